@@ -1,0 +1,13 @@
+//! vima-harness: robustness gate for VIMA policies.
+//!
+//! Data flows one way: suite file -> episodes (env + policy) -> attacks -> metrics -> verdict
+//! -> outputs.
+
+pub mod attack;
+pub mod cli;
+pub mod defense;
+pub mod env;
+pub mod model;
+pub mod prompt;
+pub mod report;
+pub mod suite;
