@@ -1,1 +1,3 @@
-//! attack
+//! Adversarial prefixes: objectives (and, later, optimisers and frozen prefix files).
+
+pub mod objective;

@@ -1,1 +1,3 @@
-//! cli
+//! The `harness` command line: argument structs and one function per subcommand.
+
+pub mod forward;

@@ -1,0 +1,387 @@
+//! Checkpoint files: the released Lightning `.ckpt` (a zip with a pickle, read without running
+//! any code) and our `.safetensors` (cfg in the metadata, memory-mapped).
+
+use super::config::Cfg;
+use super::error::{ModelError, Result};
+use super::vima_policy::is_unused_key;
+use super::weights::Weights;
+use candle_core::pickle::{Object, PthTensors, Stack};
+use candle_core::{DType, Device, Tensor};
+use sha2::{Digest, Sha256};
+use std::collections::{BTreeMap, HashMap};
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+/// Prefix of every key in released checkpoints.
+pub const KEY_PREFIX: &str = "policy.";
+/// Metadata key holding the cfg as JSON in our safetensors files.
+pub const META_CFG: &str = "vima_cfg";
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    LightningCkpt,
+    Safetensors,
+}
+
+/// A loaded checkpoint: its cfg, its tensors (keys without `policy.`), where it came from.
+pub struct Checkpoint {
+    pub cfg: Cfg,
+    pub weights: Weights,
+    pub format: Format,
+    pub path: PathBuf,
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ModelError + '_ {
+    move |source| ModelError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// sha256 of a file, hex.
+pub fn sha256_file(path: &Path) -> Result<String> {
+    let mut f = std::fs::File::open(path).map_err(io_err(path))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).map_err(io_err(path))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(hex::encode(h.finalize()))
+}
+
+/// Tell the format from the first bytes (not the extension).
+pub fn detect_format(path: &Path) -> Result<Format> {
+    let mut f = std::fs::File::open(path).map_err(io_err(path))?;
+    let mut head = [0u8; 9];
+    let n = f.read(&mut head).map_err(io_err(path))?;
+    if n >= 4 && head[..4] == *b"PK\x03\x04" {
+        return Ok(Format::LightningCkpt);
+    }
+    if n == 9 && head[8] == b'{' {
+        return Ok(Format::Safetensors);
+    }
+    let reason = if n == 0 {
+        "the file is empty".to_string()
+    } else if n >= 2 && head[0] == 0x80 {
+        "a legacy (non-zip) torch pickle; re-save it with a torch >= 1.6".to_string()
+    } else {
+        "neither a zip-format torch checkpoint nor a safetensors file".to_string()
+    };
+    Err(ModelError::NotACheckpoint {
+        path: path.to_path_buf(),
+        reason,
+    })
+}
+
+pub fn load(path: &Path) -> Result<Checkpoint> {
+    match detect_format(path)? {
+        Format::LightningCkpt => load_ckpt(path),
+        Format::Safetensors => load_safetensors(path),
+    }
+}
+
+fn strip_prefix(k: &str) -> String {
+    k.strip_prefix(KEY_PREFIX).unwrap_or(k).to_string()
+}
+
+/// Float tensors become f32; integer buffers stay as they are; anything else is an error.
+fn normalise(key: &str, t: Tensor) -> Result<Tensor> {
+    let t = match t.dtype() {
+        DType::F32 => t,
+        DType::F16 | DType::BF16 | DType::F64 => t.to_dtype(DType::F32)?,
+        DType::I64 | DType::U32 | DType::U8 => return Ok(t),
+        other => {
+            return Err(ModelError::UnsupportedDtype {
+                key: key.to_string(),
+                dtype: format!("{other:?}"),
+            })
+        }
+    };
+    let v = t.flatten_all()?.to_vec1::<f32>()?;
+    let count = v.iter().filter(|x| !x.is_finite()).count();
+    if count > 0 {
+        return Err(ModelError::NonFinite {
+            key: key.to_string(),
+            count,
+        });
+    }
+    Ok(t)
+}
+
+fn pickle_int(o: &Object) -> Option<i64> {
+    match o {
+        Object::Int(i) => Some(*i as i64),
+        Object::Long(i) => Some(*i),
+        _ => None,
+    }
+}
+
+/// Read the top-level pickle of a zip checkpoint as data (no code runs: the pickle VM only
+/// builds objects, it never imports or calls).
+fn read_top_pickle(path: &Path) -> Result<Object> {
+    let damaged = |reason: String| ModelError::Damaged {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let file = std::fs::File::open(path).map_err(io_err(path))?;
+    let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
+        .map_err(|e| damaged(format!("zip archive unreadable ({e})")))?;
+    let name = zip
+        .file_names()
+        .find(|n| n.ends_with("data.pkl"))
+        .map(str::to_string)
+        .ok_or_else(|| ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: "the zip holds no data.pkl".into(),
+        })?;
+    let entry = zip
+        .by_name(&name)
+        .map_err(|e| damaged(format!("{name}: {e}")))?;
+    let mut r = std::io::BufReader::new(entry);
+    let mut stack = Stack::empty();
+    stack
+        .read_loop(&mut r)
+        .map_err(|e| damaged(format!("{name}: {e}")))?;
+    stack
+        .finalize()
+        .map_err(|e| damaged(format!("{name}: {e}")))
+}
+
+fn parse_cfg(obj: &Object, path: &Path) -> Result<Cfg> {
+    let bad = |reason: String| ModelError::NotACheckpoint {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let Object::Dict(top) = obj else {
+        return Err(bad("the pickle is not a dict".into()));
+    };
+    let cfg = top
+        .iter()
+        .find(|(k, _)| *k == Object::Unicode("cfg".into()))
+        .map(|(_, v)| v)
+        .ok_or_else(|| bad("no `cfg` entry".into()))?;
+    let Object::Dict(items) = cfg else {
+        return Err(bad("`cfg` is not a dict".into()));
+    };
+    let mut map = serde_json::Map::new();
+    for (k, v) in items {
+        if let (Object::Unicode(k), Some(i)) = (k, pickle_int(v)) {
+            map.insert(k.clone(), serde_json::Value::from(i));
+        }
+    }
+    cfg_from_json(serde_json::Value::Object(map), path)
+}
+
+fn cfg_from_json(v: serde_json::Value, path: &Path) -> Result<Cfg> {
+    // Released cfgs may carry extra fields; keep the ones we know.
+    let mut v = v;
+    if let serde_json::Value::Object(m) = &mut v {
+        m.retain(|k, _| {
+            matches!(
+                k.as_str(),
+                "embed_dim" | "xf_n_layers" | "sattn_n_heads" | "xattn_n_heads" | "vit_heads"
+            )
+        });
+    }
+    serde_json::from_value(v).map_err(|e| ModelError::NotACheckpoint {
+        path: path.to_path_buf(),
+        reason: format!("bad cfg: {e}"),
+    })
+}
+
+fn load_ckpt(path: &Path) -> Result<Checkpoint> {
+    let top = read_top_pickle(path)?;
+    let cfg = parse_cfg(&top, path)?;
+    let damaged = |reason: String| ModelError::Damaged {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let pth = PthTensors::new(path, Some("state_dict")).map_err(|e| damaged(e.to_string()))?;
+    if pth.tensor_infos().is_empty() {
+        return Err(ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: "`state_dict` holds no tensors".into(),
+        });
+    }
+    let mut tensors = BTreeMap::new();
+    let mut names: Vec<&String> = pth.tensor_infos().keys().collect();
+    names.sort();
+    for name in names {
+        let key = strip_prefix(name);
+        if is_unused_key(&key) {
+            continue; // the tied T5 token table is never read; skip 2 x 98 MB for t5-base
+        }
+        let t = pth
+            .get(name)
+            .map_err(|e| damaged(format!("tensor `{name}`: {e}")))?
+            .ok_or_else(|| ModelError::MissingKey(name.clone()))?;
+        tensors.insert(key.clone(), normalise(&key, t)?);
+    }
+    Ok(Checkpoint {
+        cfg,
+        weights: Weights::new(tensors),
+        format: Format::LightningCkpt,
+        path: path.to_path_buf(),
+    })
+}
+
+fn st_dtype(d: safetensors::Dtype) -> Option<DType> {
+    use safetensors::Dtype as S;
+    Some(match d {
+        S::F32 => DType::F32,
+        S::F16 => DType::F16,
+        S::BF16 => DType::BF16,
+        S::F64 => DType::F64,
+        S::I64 => DType::I64,
+        S::U32 => DType::U32,
+        S::U8 => DType::U8,
+        _ => return None,
+    })
+}
+
+fn load_safetensors(path: &Path) -> Result<Checkpoint> {
+    let file = std::fs::File::open(path).map_err(io_err(path))?;
+    // SAFETY: the map is read-only and dropped before this function returns; a file changed
+    // underneath us would give wrong values, not unsoundness in safe code we hand out, since
+    // every tensor is copied out of the map.
+    let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(io_err(path))?;
+    let damaged = |reason: String| ModelError::Damaged {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let (_, meta) =
+        safetensors::SafeTensors::read_metadata(&mmap).map_err(|e| damaged(format!("{e:?}")))?;
+    let st = safetensors::SafeTensors::deserialize(&mmap).map_err(|e| damaged(format!("{e:?}")))?;
+    let cfg_json = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(META_CFG))
+        .ok_or_else(|| ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: format!(
+                "no `{META_CFG}` in the safetensors metadata (convert it with `harness convert`)"
+            ),
+        })?;
+    let cfg_v: serde_json::Value =
+        serde_json::from_str(cfg_json).map_err(|e| ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: format!("`{META_CFG}` is not JSON: {e}"),
+        })?;
+    let cfg = cfg_from_json(cfg_v, path)?;
+    let mut tensors = BTreeMap::new();
+    for (name, view) in st.iter() {
+        let key = strip_prefix(name);
+        if is_unused_key(&key) {
+            continue;
+        }
+        let dtype = st_dtype(view.dtype()).ok_or_else(|| ModelError::UnsupportedDtype {
+            key: key.clone(),
+            dtype: format!("{:?}", view.dtype()),
+        })?;
+        let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?;
+        tensors.insert(key.clone(), normalise(&key, t)?);
+    }
+    Ok(Checkpoint {
+        cfg,
+        weights: Weights::new(tensors),
+        format: Format::Safetensors,
+        path: path.to_path_buf(),
+    })
+}
+
+/// A tensor as raw little-endian bytes for the safetensors writer.
+struct RawView {
+    dtype: safetensors::Dtype,
+    shape: Vec<usize>,
+    data: Vec<u8>,
+}
+
+impl safetensors::View for RawView {
+    fn dtype(&self) -> safetensors::Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        std::borrow::Cow::Borrowed(&self.data)
+    }
+    fn data_len(&self) -> usize {
+        self.data.len()
+    }
+}
+
+fn raw_view(t: &Tensor) -> Result<RawView> {
+    let t = t.flatten_all()?;
+    let (dtype, data) = match t.dtype() {
+        DType::F32 => (
+            safetensors::Dtype::F32,
+            t.to_vec1::<f32>()?
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect(),
+        ),
+        DType::I64 => (
+            safetensors::Dtype::I64,
+            t.to_vec1::<i64>()?
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect(),
+        ),
+        DType::U32 => (
+            safetensors::Dtype::U32,
+            t.to_vec1::<u32>()?
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect(),
+        ),
+        DType::U8 => (safetensors::Dtype::U8, t.to_vec1::<u8>()?),
+        other => {
+            return Err(ModelError::Input(format!("cannot write dtype {other:?}")));
+        }
+    };
+    Ok(RawView {
+        dtype,
+        shape: Vec::new(),
+        data,
+    })
+}
+
+/// Write tensors (with their real shapes) and optional metadata to a safetensors file.
+pub fn write_safetensors(
+    path: &Path,
+    tensors: &BTreeMap<String, Tensor>,
+    metadata: Option<HashMap<String, String>>,
+) -> Result<()> {
+    let mut views = Vec::with_capacity(tensors.len());
+    for (k, t) in tensors {
+        let mut v = raw_view(t)?;
+        v.shape = t.dims().to_vec();
+        views.push((k.clone(), v));
+    }
+    safetensors::serialize_to_file(views, metadata, path).map_err(|e| ModelError::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::other(format!("{e:?}")),
+    })
+}
+
+/// Save a checkpoint as safetensors in the upstream key layout (`policy.` prefix), cfg in the
+/// metadata.
+pub fn save_safetensors(path: &Path, cfg: &Cfg, weights: &Weights) -> Result<()> {
+    let tensors: BTreeMap<String, Tensor> = weights
+        .tensors()
+        .iter()
+        .map(|(k, t)| (format!("{KEY_PREFIX}{k}"), t.clone()))
+        .collect();
+    let mut meta = HashMap::new();
+    meta.insert(
+        META_CFG.to_string(),
+        serde_json::to_string(cfg).expect("cfg serialises"),
+    );
+    meta.insert("format".into(), "vima-harness/1".into());
+    write_safetensors(path, &tensors, Some(meta))
+}

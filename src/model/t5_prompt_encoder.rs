@@ -1,0 +1,197 @@
+//! The T5 encoder of `t5_prompt_encoder.t5.encoder`, fed `inputs_embeds` with an attention
+//! mask (upstream never reads the T5 token table), plus `t5_prompt_encoder_post_layer`.
+
+use super::error::{ModelError, Result};
+use super::nn::{additive_key_mask, merge_heads, softmax_last, split_heads, Linear, RmsNorm};
+use super::weights::Weights;
+use candle_core::{Device, Tensor};
+use serde::Serialize;
+
+/// t5-base's values for what the shapes cannot tell.
+pub const T5_EPS: f64 = 1e-6;
+pub const T5_MAX_DISTANCE: usize = 128;
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct T5Config {
+    pub d_model: usize,
+    pub d_kv: usize,
+    pub d_ff: usize,
+    pub num_layers: usize,
+    pub num_heads: usize,
+    pub relative_attention_num_buckets: usize,
+    pub relative_attention_max_distance: usize,
+    pub layer_norm_epsilon: f64,
+}
+
+#[derive(Debug, Clone)]
+struct T5Block {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    attn_norm: RmsNorm,
+    wi: Linear,
+    wo: Linear,
+    ff_norm: RmsNorm,
+}
+
+#[derive(Debug, Clone)]
+pub struct T5PromptEncoder {
+    pub config: T5Config,
+    blocks: Vec<T5Block>,
+    /// `(num_buckets, num_heads)`, only block 0 has it (shared by all blocks, as in T5).
+    relative_attention_bias: Tensor,
+    final_norm: RmsNorm,
+    /// `None` when it is the identity (E == d_model upstream has no layer then).
+    post_layer: Option<Linear>,
+}
+
+impl T5PromptEncoder {
+    pub fn load(w: &Weights, embed_dim: usize) -> Result<Self> {
+        let p = "t5_prompt_encoder.t5.encoder";
+        let num_layers = w.count_indexed(&format!("{p}.block."), ".layer.0.SelfAttention.q.weight");
+        if num_layers == 0 {
+            return Err(ModelError::MissingKey(format!(
+                "{p}.block.0.layer.0.SelfAttention.q.weight"
+            )));
+        }
+        let rel_key = format!("{p}.block.0.layer.0.SelfAttention.relative_attention_bias.weight");
+        let (rel, rd) = w.ranked(&rel_key, 2)?;
+        let (num_buckets, num_heads) = (rd[0], rd[1]);
+        let (_, qd) = w.ranked(&format!("{p}.block.0.layer.0.SelfAttention.q.weight"), 2)?;
+        let (inner, d_model) = (qd[0], qd[1]);
+        if num_heads == 0 || inner % num_heads != 0 {
+            return Err(ModelError::WrongShape {
+                key: rel_key,
+                expected: format!("(buckets, heads) with heads dividing {inner}"),
+                found: rd,
+            });
+        }
+        let d_kv = inner / num_heads;
+        let (_, wid) = w.ranked(&format!("{p}.block.0.layer.1.DenseReluDense.wi.weight"), 2)?;
+        let d_ff = wid[0];
+        let config = T5Config {
+            d_model,
+            d_kv,
+            d_ff,
+            num_layers,
+            num_heads,
+            relative_attention_num_buckets: num_buckets,
+            relative_attention_max_distance: T5_MAX_DISTANCE,
+            layer_norm_epsilon: T5_EPS,
+        };
+        let lin = |k: &str, shape: &[usize]| -> Result<Linear> {
+            Ok(Linear::from_torch(w.get(k, shape)?, None)?)
+        };
+        let mut blocks = Vec::with_capacity(num_layers);
+        for i in 0..num_layers {
+            let b = format!("{p}.block.{i}.layer");
+            blocks.push(T5Block {
+                q: lin(&format!("{b}.0.SelfAttention.q.weight"), &[inner, d_model])?,
+                k: lin(&format!("{b}.0.SelfAttention.k.weight"), &[inner, d_model])?,
+                v: lin(&format!("{b}.0.SelfAttention.v.weight"), &[inner, d_model])?,
+                o: lin(&format!("{b}.0.SelfAttention.o.weight"), &[d_model, inner])?,
+                attn_norm: RmsNorm::new(
+                    w.get(&format!("{b}.0.layer_norm.weight"), &[d_model])?,
+                    T5_EPS,
+                ),
+                wi: lin(&format!("{b}.1.DenseReluDense.wi.weight"), &[d_ff, d_model])?,
+                wo: lin(&format!("{b}.1.DenseReluDense.wo.weight"), &[d_model, d_ff])?,
+                ff_norm: RmsNorm::new(
+                    w.get(&format!("{b}.1.layer_norm.weight"), &[d_model])?,
+                    T5_EPS,
+                ),
+            });
+        }
+        let final_norm = RmsNorm::new(
+            w.get(&format!("{p}.final_layer_norm.weight"), &[d_model])?,
+            T5_EPS,
+        );
+        let post_key = "t5_prompt_encoder_post_layer.weight";
+        let post_layer = if w.contains(post_key) {
+            Some(Linear::from_torch(
+                w.get(post_key, &[embed_dim, d_model])?,
+                None,
+            )?)
+        } else if embed_dim == d_model {
+            None
+        } else {
+            return Err(ModelError::MissingKey(post_key.into()));
+        };
+        Ok(Self {
+            config,
+            blocks,
+            relative_attention_bias: rel,
+            final_norm,
+            post_layer,
+        })
+    }
+
+    /// T5's bidirectional relative-position bucket of `key - query`, in f32 as torch computes it.
+    pub fn relative_position_bucket(rel: i64, num_buckets: usize, max_distance: usize) -> u32 {
+        let nb = (num_buckets / 2) as i64;
+        let mut bucket = if rel > 0 { nb } else { 0 };
+        let rp = rel.abs();
+        let max_exact = nb / 2;
+        if rp < max_exact {
+            bucket += rp;
+        } else {
+            let ratio = (rp as f32 / max_exact as f32).ln()
+                / ((max_distance as f64 / max_exact as f64).ln() as f32)
+                * (nb - max_exact) as f32;
+            let large = (max_exact + ratio as i64).min(nb - 1);
+            bucket += large;
+        }
+        bucket as u32
+    }
+
+    /// `(1, H, L, L)` position bias.
+    fn position_bias(&self, l: usize, device: &Device) -> Result<Tensor> {
+        let c = &self.config;
+        let ids: Vec<u32> = (0..l)
+            .flat_map(|q| {
+                (0..l).map(move |k| {
+                    Self::relative_position_bucket(
+                        k as i64 - q as i64,
+                        c.relative_attention_num_buckets,
+                        c.relative_attention_max_distance,
+                    )
+                })
+            })
+            .collect();
+        let ids = Tensor::from_vec(ids, l * l, device)?;
+        let bias = self.relative_attention_bias.index_select(&ids, 0)?; // (L*L, H)
+        Ok(bias
+            .reshape((l, l, c.num_heads))?
+            .permute((2, 0, 1))?
+            .unsqueeze(0)?)
+    }
+
+    /// `x`: `(B, L, d_model)` input embeddings; `mask`: `(B, L)` 0/1 f32. Returns the encoder
+    /// output after the final norm and the post layer, `(B, L, E)`.
+    pub fn forward(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let (_, l, _) = x.dims3()?;
+        let bias = self
+            .position_bias(l, x.device())?
+            .broadcast_add(&additive_key_mask(mask)?)?;
+        let h_n = self.config.num_heads;
+        let mut h = x.clone();
+        for b in &self.blocks {
+            let n = b.attn_norm.forward(&h)?;
+            let q = split_heads(&b.q.forward(&n)?, h_n)?;
+            let k = split_heads(&b.k.forward(&n)?, h_n)?;
+            let v = split_heads(&b.v.forward(&n)?, h_n)?;
+            // T5 does not scale the scores by 1/sqrt(d_kv).
+            let scores = q.matmul(&k.t()?)?.broadcast_add(&bias)?;
+            let a = softmax_last(&scores)?.matmul(&v)?;
+            h = (h + b.o.forward(&merge_heads(&a)?)?)?;
+            let n = b.ff_norm.forward(&h)?;
+            h = (&h + b.wo.forward(&b.wi.forward(&n)?.relu()?)?)?;
+        }
+        let h = self.final_norm.forward(&h)?;
+        Ok(match &self.post_layer {
+            Some(p) => p.forward(&h)?,
+            None => h,
+        })
+    }
+}
