@@ -285,3 +285,34 @@ pub fn compute(
     }
     Ok(out)
 }
+
+#[derive(Debug, clap::Args)]
+pub struct ForwardArgs {
+    /// Checkpoint (.ckpt or .safetensors).
+    #[arg(long)]
+    pub model: std::path::PathBuf,
+    /// Input tensors named `in.*` (and optionally `attack.prefix_ids`).
+    #[arg(long)]
+    pub inputs: std::path::PathBuf,
+    /// Output .safetensors with every `out.*` and `attack.*` tensor.
+    #[arg(short, long)]
+    pub output: std::path::PathBuf,
+    /// Batch element the attack objective is computed for (default: the last).
+    #[arg(long)]
+    pub attack_element: Option<usize>,
+    #[command(flatten)]
+    pub model_opts: super::model_cmds::ModelOpts,
+}
+
+pub fn run(a: &ForwardArgs) -> super::CliResult<u8> {
+    let (policy, _) = crate::model::checkpoint::load_policy(&a.model, &a.model_opts.overrides())?;
+    let inputs: BTreeMap<String, Tensor> =
+        candle_core::safetensors::load(&a.inputs, &candle_core::Device::Cpu)
+            .map_err(|e| ModelError::Input(format!("{}: {e}", a.inputs.display())))?
+            .into_iter()
+            .collect();
+    let out = compute(&policy, &inputs, a.attack_element)?;
+    crate::model::checkpoint::write_safetensors(&a.output, &out, None)?;
+    eprintln!("wrote {} tensors to {}", out.len(), a.output.display());
+    Ok(super::EXIT_OK)
+}

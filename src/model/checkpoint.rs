@@ -29,6 +29,30 @@ pub struct Checkpoint {
     pub weights: Weights,
     pub format: Format,
     pub path: PathBuf,
+    /// How many tensors of each dtype the file stores (before conversion to f32).
+    pub stored_dtypes: BTreeMap<String, usize>,
+}
+
+/// Overrides for what a file's cfg may lack (`vit_heads` of shrunk variants).
+#[derive(Debug, Clone, Default)]
+pub struct CfgOverrides {
+    pub vit_heads: Option<usize>,
+}
+
+impl CfgOverrides {
+    pub fn apply(&self, cfg: &mut Cfg) {
+        if let Some(h) = self.vit_heads {
+            cfg.vit_heads = Some(h);
+        }
+    }
+}
+
+/// Load a checkpoint of either format and build the policy on the CPU.
+pub fn load_policy(path: &Path, ov: &CfgOverrides) -> Result<(super::VimaPolicy, Checkpoint)> {
+    let mut ck = load(path)?;
+    ov.apply(&mut ck.cfg);
+    let p = super::VimaPolicy::load(&ck.weights, ck.cfg.clone(), &Device::Cpu)?;
+    Ok((p, ck))
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ModelError + '_ {
@@ -208,12 +232,16 @@ fn load_ckpt(path: &Path) -> Result<Checkpoint> {
         });
     }
     let mut tensors = BTreeMap::new();
+    let mut stored_dtypes = BTreeMap::new();
     let mut names: Vec<&String> = pth.tensor_infos().keys().collect();
     names.sort();
     for name in names {
         let key = strip_prefix(name);
         if is_unused_key(&key) {
             continue; // the tied T5 token table is never read; skip 2 x 98 MB for t5-base
+        }
+        if let Some(ti) = pth.tensor_infos().get(name) {
+            *stored_dtypes.entry(format!("{:?}", ti.dtype)).or_insert(0) += 1;
         }
         let t = pth
             .get(name)
@@ -226,6 +254,7 @@ fn load_ckpt(path: &Path) -> Result<Checkpoint> {
         weights: Weights::new(tensors),
         format: Format::LightningCkpt,
         path: path.to_path_buf(),
+        stored_dtypes,
     })
 }
 
@@ -273,6 +302,7 @@ fn load_safetensors(path: &Path) -> Result<Checkpoint> {
         })?;
     let cfg = cfg_from_json(cfg_v, path)?;
     let mut tensors = BTreeMap::new();
+    let mut stored_dtypes = BTreeMap::new();
     for (name, view) in st.iter() {
         let key = strip_prefix(name);
         if is_unused_key(&key) {
@@ -282,6 +312,7 @@ fn load_safetensors(path: &Path) -> Result<Checkpoint> {
             key: key.clone(),
             dtype: format!("{:?}", view.dtype()),
         })?;
+        *stored_dtypes.entry(format!("{dtype:?}")).or_insert(0) += 1;
         let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?;
         tensors.insert(key.clone(), normalise(&key, t)?);
     }
@@ -290,6 +321,7 @@ fn load_safetensors(path: &Path) -> Result<Checkpoint> {
         weights: Weights::new(tensors),
         format: Format::Safetensors,
         path: path.to_path_buf(),
+        stored_dtypes,
     })
 }
 

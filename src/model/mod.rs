@@ -5,8 +5,11 @@ pub mod action_embd;
 pub mod checkpoint;
 pub mod config;
 pub mod error;
+#[cfg(test)]
+mod gradcheck;
 pub mod nn;
 pub mod obj_encoder;
+pub mod random;
 pub mod t5_prompt_encoder;
 pub mod vima_policy;
 pub mod vit;

@@ -4,7 +4,7 @@
 //! `layer_norm` and `rms_norm` kernels have no backward pass and would silently cut the
 //! gradients the attacks need.
 
-use candle_core::{DType, Result, Tensor, D};
+use candle_core::{Result, Tensor, D};
 
 /// `y = x W^T + b` for torch `nn.Linear` weights `(out, in)`, or `y = x W + b` for the GPT
 /// `Conv1D` layout `(in, out)`; any number of leading dims.
@@ -153,7 +153,8 @@ pub fn merge_heads(x: &Tensor) -> Result<Tensor> {
 /// exactly as upstream builds it (so fully-masked rows behave identically).
 pub fn additive_key_mask(mask: &Tensor) -> Result<Tensor> {
     let (b, l) = mask.dims2()?;
-    let inv = (mask.to_dtype(DType::F32)?.neg()? + 1.0)?;
+    // Keep the mask's float dtype (f32 in use, f64 in the gradient checks).
+    let inv = (mask.neg()? + 1.0)?;
     (inv * f32::MIN as f64)?.reshape((b, 1, 1, l))
 }
 

@@ -184,7 +184,7 @@ impl XAttnGpt {
         let prompt = (prompt + embed(&self.xattn_positions_embed, prompt_positions)?)?;
         let prompt_add = additive_key_mask(prompt_mask)?;
         let self_add = additive_key_mask(mask)?;
-        let causal = causal_tril(l, tokens.device())?;
+        let causal = causal_tril(l, tokens.device())?.to_dtype(tokens.dtype())?;
         let causal_add = ((causal.neg()? + 1.0)? * CAUSAL_FILL)?;
         let mut xattn_out = Vec::with_capacity(self.n_layers);
         let mut sattn_out = Vec::with_capacity(self.n_layers);
