@@ -48,3 +48,7 @@ pub enum PromptItem {
 pub struct Prompt {
     pub items: Vec<PromptItem>,
 }
+
+pub mod tokenizer;
+
+pub use tokenizer::{PromptTokenizer, Token, TokenizerError, PLACEHOLDERS};
