@@ -49,6 +49,8 @@ pub struct Prompt {
     pub items: Vec<PromptItem>,
 }
 
+pub mod crop;
 pub mod tokenizer;
 
+pub use crop::{extract_object, CropError, ObjectCrop, RgbImage, SegmImage};
 pub use tokenizer::{PromptTokenizer, Token, TokenizerError, PLACEHOLDERS};
