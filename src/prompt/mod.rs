@@ -49,8 +49,13 @@ pub struct Prompt {
     pub items: Vec<PromptItem>,
 }
 
+pub mod assembly;
 pub mod crop;
 pub mod tokenizer;
 
+pub use assembly::{
+    assemble_prompt, assemble_tokens, flatten_objects, observation_objects, pad_prompt_images,
+    AssemblyError, ObjectBatch, PlaceholderType, PromptAsset, PromptAssets, PromptBatch,
+};
 pub use crop::{extract_object, CropError, ObjectCrop, RgbImage, SegmImage};
 pub use tokenizer::{PromptTokenizer, Token, TokenizerError, PLACEHOLDERS};
