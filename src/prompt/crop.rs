@@ -229,6 +229,9 @@ pub fn extract_object(
 
 /// OpenCV `INTER_AREA` resize of planar u8 data (`channels` planes of `sh` x `sw`) to `dh` x `dw`.
 /// Channels are independent in OpenCV too, so planar and interleaved give the same numbers.
+/// Bit-exactness is verified for 3-channel 32x32 outputs (the crop size); for upscales to other
+/// widths OpenCV finishes rows that are not a multiple of its vector width with an exactly
+/// rounded scalar loop, which this does not model.
 pub fn resize_area_chw(
     src: &[u8],
     channels: usize,

@@ -58,4 +58,7 @@ pub use assembly::{
     AssemblyError, ObjectBatch, PlaceholderType, PromptAsset, PromptAssets, PromptBatch,
 };
 pub use crop::{extract_object, CropError, ObjectCrop, RgbImage, SegmImage};
-pub use tokenizer::{PromptTokenizer, Token, TokenizerError, PLACEHOLDERS};
+pub use tokenizer::{
+    train_unigram, PromptTokenizer, Token, TokenizerArgs, TokenizerError, PLACEHOLDERS,
+    TOKENIZER_ENV,
+};

@@ -144,6 +144,21 @@ pub struct PromptTokenizer {
     special_ids: BTreeSet<u32>,
 }
 
+/// The `--tokenizer PATH` command-line option, for `#[command(flatten)]` into a subcommand.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct TokenizerArgs {
+    /// T5 tokenizer.json (t5-base's); defaults to $HARNESS_TOKENIZER.
+    #[arg(long, value_name = "PATH")]
+    pub tokenizer: Option<PathBuf>,
+}
+
+impl TokenizerArgs {
+    /// Loads the tokenizer the flag or `HARNESS_TOKENIZER` names.
+    pub fn load(&self) -> Result<PromptTokenizer> {
+        PromptTokenizer::from_flag_or_env(self.tokenizer.as_deref())
+    }
+}
+
 /// Picks the tokenizer file: the flag first, then `HARNESS_TOKENIZER`.
 pub fn resolve_tokenizer_path(flag: Option<&Path>) -> Result<PathBuf> {
     if let Some(p) = flag {
