@@ -548,6 +548,41 @@ mod tests {
         assert!(failures.is_empty(), "{failures:#?}");
     }
 
+    /// Every side 1..=160 (noise), compared through sha256 of OpenCV's HWC output.
+    #[test]
+    fn resize_matches_opencv_hashes_for_every_side() {
+        use sha2::{Digest, Sha256};
+        let bytes = std::fs::read(FIXTURE).unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        let mut checked = 0;
+        let mut failures = Vec::new();
+        for name in st.names() {
+            let parts: Vec<&str> = name.split('.').collect();
+            if parts[0] != "sha" {
+                continue;
+            }
+            let size: usize = parts[1].parse().unwrap();
+            let seed: u32 = parts[3].parse().unwrap();
+            let input = fixture_input(size, parts[2], seed);
+            let chw = resize_area_chw(&hwc_to_chw(&input, size, size), 3, size, size, 32, 32);
+            let mut hwc = vec![0u8; chw.len()];
+            for c in 0..3 {
+                for p in 0..32 * 32 {
+                    hwc[p * 3 + c] = chw[c * 32 * 32 + p];
+                }
+            }
+            if Sha256::digest(&hwc).as_slice() != st.tensor(name).unwrap().data() {
+                failures.push(size);
+            }
+            checked += 1;
+        }
+        assert_eq!(checked, 160);
+        assert!(
+            failures.is_empty(),
+            "sides that differ from OpenCV: {failures:?}"
+        );
+    }
+
     fn fixture_scene(seed: u32) -> (RgbImage, SegmImage) {
         let mut g = XorShift(seed);
         let mut rgb = vec![0u8; 3 * 128 * 256];
