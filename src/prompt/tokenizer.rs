@@ -768,6 +768,33 @@ pub(crate) mod tests {
         );
     }
 
+    /// The fixture rewritten the way t5-base's file is laid out: old-style Metaspace fields
+    /// (`add_prefix_space`) and 100 `<extra_id_N>` special tokens after the model's pieces.
+    #[test]
+    fn t5_base_shaped_file_loads() {
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(FIXTURE).unwrap()).unwrap();
+        let old_meta = serde_json::json!({"type": "Metaspace", "replacement": "▁",
+            "add_prefix_space": true});
+        v["pre_tokenizer"] = serde_json::json!({"type": "Sequence",
+            "pretokenizers": [{"type": "WhitespaceSplit"}, old_meta.clone()]});
+        v["decoder"] = old_meta;
+        let added = v["added_tokens"].as_array_mut().unwrap();
+        for i in 0..100u32 {
+            added.push(serde_json::json!({"id": FIXTURE_VOCAB + i,
+                "content": format!("<extra_id_{}>", 99 - i), "single_word": false,
+                "lstrip": false, "rstrip": false, "normalized": false, "special": true}));
+        }
+        let bytes = serde_json::to_vec(&v).unwrap();
+        let t = PromptTokenizer::from_bytes(&bytes, "t5-shaped").unwrap();
+        assert_eq!(t.vocab_size(), FIXTURE_VOCAB as usize + 142);
+        assert_eq!(t.placeholder_ids()[0], FIXTURE_VOCAB + 100);
+        assert_eq!(t.special_ids().len(), 103);
+        let text = "Put the {dragged_obj_1} into the {base_obj}.";
+        // Same words; the placeholders only moved up by 100 ids.
+        assert_eq!(t.tokenize(text).unwrap(), tiny().tokenize(text).unwrap());
+    }
+
     #[test]
     fn fingerprint_is_sha256_of_file() {
         let bytes = std::fs::read(FIXTURE).unwrap();
