@@ -655,8 +655,8 @@ mod tests {
         let rgb = RgbImage::from_chw(vec![200; 3 * 64], 8, 8).unwrap();
         let o = extract_object(&rgb, &segm, 7).unwrap().unwrap();
         assert_eq!(o.bbox, [4, 2, 2, 1]);
-        // Square 3x3: one zero column pad before... diff 1 -> 0 before, 1 after; upscaled, the
-        // right part of the crop is dark and the left stays 200.
+        // 3 tall, 2 wide: padded to 3x3 with 0 columns before and 1 after, so after upscaling
+        // the left edge keeps the object's 200 and the right edge is the zero padding.
         assert_eq!(o.crop[0], 200);
         assert_eq!(o.crop[31], 0);
         assert!(extract_object(&rgb, &segm, 8).unwrap().is_none());

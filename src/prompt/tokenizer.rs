@@ -470,8 +470,7 @@ pub fn train_unigram(texts: &[&str], vocab_size: u32) -> Result<Tokenizer> {
 
     // Canonical order: the three specials, then score descending, ties by text.
     let mut pieces: Vec<(String, f64)> = model.iter().map(|(p, s)| (p.clone(), *s)).collect();
-    let rest = pieces.split_off(3);
-    let mut rest = rest;
+    let mut rest = pieces.split_off(3);
     rest.sort_by(|a, b| b.1.total_cmp(&a.1).then_with(|| a.0.cmp(&b.0)));
     pieces.extend(rest);
     if pieces[..3].iter().map(|p| p.0.as_str()).ne([PAD, EOS, UNK]) {
