@@ -339,7 +339,7 @@ mod tests {
 
     const GOLDEN: &str = concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/golden_prompt_inputs.safetensors"
+        "/tests/fixtures/golden_tiny.safetensors"
     );
 
     /// An image with objects `ids` drawn as 3x3 squares at distinct places, colour = id.
