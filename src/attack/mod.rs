@@ -1,3 +1,7 @@
-//! Adversarial prefixes: objectives (and, later, optimisers and frozen prefix files).
+//! Adversarial prefixes: demos, objectives, candidate vocabulary, optimisers, runs.
 
+pub mod demo;
 pub mod objective;
+pub mod optimize;
+pub mod run;
+pub mod vocab;

@@ -170,17 +170,13 @@ pub fn run(a: &BenchModelArgs) -> CliResult<u8> {
     let obs1: Vec<Vec<Objects>> = (0..steps).map(|t| vec![random_objects(q, t)]).collect();
     let eobs1: EncodedObs = p.encode_obs(&obs1, &vec![vec![0u32]; steps])?;
     let acts1 = p.encode_action_history(&vec![vec![DiscreteAction::default()]; steps - 1])?;
-    let ctx = Context {
-        prompt: &pe[0],
-        obs: &eobs1,
-        actions: Some(&acts1),
-    };
-    let clean = objective::clean_features(&p, &ctx)?;
+    let ctx = Context::new(&p, pe[0].clone(), eobs1, Some(acts1))?;
+    let demos = std::slice::from_ref(&ctx);
     let ids: Vec<u32> = (0..a.prefix_tokens as u32)
         .map(|i| (i * 37 + 5) % vocab)
         .collect();
     let ms = median_ms(a.iters, || {
-        objective::grad_onehot(&p, &ctx, &clean, &ids, &ObjectiveWeights::OURS)?;
+        objective::grad_onehot(&p, demos, &ids, &ObjectiveWeights::OURS)?;
         Ok(())
     })?;
     let lp = a.prefix_tokens + pe[0].mask.len();

@@ -116,7 +116,10 @@ pub fn read_prompts(inputs: &BTreeMap<String, Tensor>) -> Result<Vec<Prompt>> {
 }
 
 /// Observations `[L][B]` and end-effector types from `in.obs.*` and `in.ee`.
-pub fn read_obs(inputs: &BTreeMap<String, Tensor>) -> Result<(Vec<Vec<Objects>>, Vec<Vec<u32>>)> {
+/// Observations `[L][B]` and end-effector types `[L][B]`.
+pub type ObsGrid = (Vec<Vec<Objects>>, Vec<Vec<u32>>);
+
+pub fn read_obs(inputs: &BTreeMap<String, Tensor>) -> Result<ObsGrid> {
     let ee_t = need(inputs, "in.ee")?;
     let (l, b) = ee_t.dims2()?;
     let ee: Vec<u32> = ints(ee_t)?.into_iter().map(|e| e as u32).collect();
@@ -265,15 +268,11 @@ pub fn compute(
             Some(a) => Some(a.i((.., e..e + 1))?.contiguous()?),
             None => None,
         };
-        let ctx = Context {
-            prompt: &pe[e],
-            obs: &obs_e,
-            actions: act_e.as_ref(),
-        };
-        let clean = objective::clean_features(policy, &ctx)?;
-        let (t, g) = objective::grad_onehot(policy, &ctx, &clean, &ids, &ObjectiveWeights::OURS)?;
-        let (_, gd) =
-            objective::grad_onehot(policy, &ctx, &clean, &ids, &ObjectiveWeights::DISCRETE)?;
+        let ctx = Context::new(policy, pe[e].clone(), obs_e, act_e)?;
+        let demos = std::slice::from_ref(&ctx);
+        let (_, t, g) = objective::grad_onehot(policy, demos, &ids, &ObjectiveWeights::OURS)?;
+        let (_, _, gd) = objective::grad_onehot(policy, demos, &ids, &ObjectiveWeights::DISCRETE)?;
+        let t = &t[0];
         let scalar = |x: &Tensor| -> Result<Tensor> { Ok(x.reshape(1)?) };
         out.insert("attack.prefix_ids".into(), pids.clone());
         out.insert("attack.l_cont".into(), scalar(&t.l_cont)?);

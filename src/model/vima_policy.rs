@@ -11,7 +11,7 @@ use super::t5_prompt_encoder::T5PromptEncoder;
 use super::weights::{is_buffer_key, Weights};
 use super::xattn_gpt::XAttnGpt;
 use crate::prompt::{Objects, Prompt, PromptItem, CROP_LEN, CROP_SIZE};
-use candle_core::{DType, Device, IndexOp, Tensor};
+use candle_core::{Device, IndexOp, Tensor};
 
 /// Keys upstream stores but never reads: the tied T5 token table (upstream feeds embeddings).
 pub fn is_unused_key(key: &str) -> bool {
@@ -128,8 +128,7 @@ fn batch_objects(images: &[&Objects], n_max: [usize; 2], dev: &Device) -> Result
     let mut crops = Vec::with_capacity(2);
     let mut bbox = Vec::with_capacity(2);
     let mut mask = vec![Vec::with_capacity(n_max[0] + n_max[1]); n];
-    for v in 0..2 {
-        let q = n_max[v];
+    for (v, &q) in n_max.iter().enumerate() {
         let mut c = vec![0u8; n * q * CROP_LEN];
         let mut b = vec![0f32; n * q * 4];
         for (i, img) in images.iter().enumerate() {
@@ -350,7 +349,7 @@ impl VimaPolicy {
                 Tensor::cat(
                     &[
                         p.embeds.clone(),
-                        Tensor::zeros((l - n, d), DType::F32, &self.device)?,
+                        Tensor::zeros((l - n, d), p.embeds.dtype(), &self.device)?,
                     ],
                     0,
                 )?
@@ -362,9 +361,17 @@ impl VimaPolicy {
             m.resize(l, false);
             mask_bool.push(m);
         }
-        let x = Tensor::stack(&rows, 0)?;
-        let mask = mask_tensor(&mask_bool, &self.device)?;
-        let tokens = self.t5.forward(&x, &mask)?;
+        self.encode_prompt_tensor(&Tensor::stack(&rows, 0)?, mask_bool)
+    }
+
+    /// The T5 encoder and its post layer on an already padded batch `(B, L, d_model)`.
+    pub fn encode_prompt_tensor(
+        &self,
+        x: &Tensor,
+        mask_bool: Vec<Vec<bool>>,
+    ) -> Result<EncodedPrompt> {
+        let mask = mask_tensor(&mask_bool, &self.device)?.to_dtype(x.dtype())?;
+        let tokens = self.t5.forward(x, &mask)?;
         Ok(EncodedPrompt {
             tokens,
             mask,

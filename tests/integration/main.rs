@@ -1,5 +1,6 @@
 //! The one integration-test binary.
 
+mod attack;
 mod checkpoint;
 mod golden;
 mod prompt;

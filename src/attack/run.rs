@@ -1,0 +1,115 @@
+//! An attack run: steps of an optimiser with the state saved after each one, so a killed run
+//! resumes where it stopped and ends exactly where an uninterrupted one does.
+
+use super::optimize::{self, AttackConfig, AttackState, Problem, StepTimes};
+use crate::model::{ModelError, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// What identifies a run: its config and the sha256 of the model, tokenizer and demos. A
+/// state file of another run is never resumed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunIdentity {
+    pub config: AttackConfig,
+    pub model_sha256: String,
+    pub tokenizer_sha256: String,
+    pub demo_sha256: Vec<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct StateFile {
+    identity: RunIdentity,
+    state: AttackState,
+}
+
+/// The state file of an output path: `NAME.toml` -> `NAME.toml.state.json`.
+pub fn state_path(output: &Path) -> PathBuf {
+    let mut s = output.as_os_str().to_owned();
+    s.push(".state.json");
+    PathBuf::from(s)
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ModelError + '_ {
+    move |source| ModelError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Write `bytes` to `path` atomically (temp file + rename), so a kill never leaves half a file.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    {
+        use std::io::Write;
+        let mut f = std::fs::File::create(&tmp).map_err(io(&tmp))?;
+        f.write_all(bytes).map_err(io(&tmp))?;
+        f.sync_all().map_err(io(&tmp))?;
+    }
+    std::fs::rename(&tmp, path).map_err(io(path))
+}
+
+/// Load the state to resume from, if `path` holds one of this run.
+pub fn load_state(path: &Path, id: &RunIdentity) -> Result<Option<AttackState>> {
+    let bytes = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(io(path)(e)),
+    };
+    let sf: StateFile = serde_json::from_slice(&bytes).map_err(|e| ModelError::Damaged {
+        path: path.to_path_buf(),
+        reason: format!("attack state unreadable ({e}); delete it to start over"),
+    })?;
+    if sf.identity != *id {
+        return Err(ModelError::Input(format!(
+            "{} belongs to another attack run (config, model, tokenizer or demos differ); delete it or choose another output",
+            path.display()
+        )));
+    }
+    Ok(Some(sf.state))
+}
+
+pub fn save_state(path: &Path, id: &RunIdentity, st: &AttackState) -> Result<()> {
+    let sf = StateFile {
+        identity: id.clone(),
+        state: st.clone(),
+    };
+    write_atomic(path, &serde_json::to_vec(&sf).expect("serialisable"))
+}
+
+/// Run (or resume) up to `cfg.steps` steps, saving after each. `stop_after` ends early after
+/// that many steps of this call (a test's stand-in for a kill).
+pub fn run(
+    pb: &Problem,
+    id: &RunIdentity,
+    state_file: &Path,
+    stop_after: Option<usize>,
+    mut on_step: impl FnMut(&AttackState, Option<StepTimes>),
+) -> Result<AttackState> {
+    let cfg = &id.config;
+    let mut st = match load_state(state_file, id)? {
+        Some(s) => s,
+        None => {
+            let s = optimize::initial_state(pb, cfg)?;
+            save_state(state_file, id, &s)?;
+            s
+        }
+    };
+    let mut done_here = 0;
+    while st.step < cfg.steps {
+        if stop_after.is_some_and(|n| done_here >= n) {
+            break;
+        }
+        let times = optimize::step(pb, cfg, &mut st)?;
+        save_state(state_file, id, &st)?;
+        on_step(&st, times);
+        done_here += 1;
+    }
+    Ok(st)
+}

@@ -1,0 +1,268 @@
+//! Attacks on the tiny policy: objective batching, each method lowers its loss, determinism,
+//! kill + resume, and the candidate filter.
+
+use crate::golden::{fixture, golden, tiny_policy};
+use proptest::prelude::*;
+use vima_harness::attack::demo::{Demo, DemoMeta};
+use vima_harness::attack::objective::{self, Context, ObjectiveWeights};
+use vima_harness::attack::optimize::{self, AttackConfig, Method, Problem};
+use vima_harness::attack::run::{self, RunIdentity};
+use vima_harness::attack::vocab::{retokenizes, CandidateVocab};
+use vima_harness::cli::forward::{read_actions, read_obs, read_prompts};
+use vima_harness::model::VimaPolicy;
+use vima_harness::prompt::tokenizer::PromptTokenizer;
+use vima_harness::prompt::PromptItem;
+
+pub fn tokenizer() -> PromptTokenizer {
+    PromptTokenizer::from_file(fixture("tokenizer_tiny.json")).unwrap()
+}
+
+/// A demo built from the golden inputs of batch element 1 (its prompt image and both
+/// observation steps), with a prompt text the tiny tokenizer knows.
+pub fn golden_demo() -> Demo {
+    let g = golden();
+    let prompts = read_prompts(&g).unwrap();
+    let image = prompts[1]
+        .items
+        .iter()
+        .find_map(|it| match it {
+            PromptItem::Image(o) => Some(o.clone()),
+            _ => None,
+        })
+        .unwrap();
+    let (obs, ee) = read_obs(&g).unwrap();
+    let hist = read_actions(&g).unwrap().unwrap();
+    let mut last = hist[0][1];
+    last.pose1_position = [10, 20];
+    Demo {
+        meta: DemoMeta {
+            task: "visual_manipulation".into(),
+            seed: 0,
+            prompt: "Put the {dragged_obj} into the bowl.".into(),
+            ee: ee.iter().map(|r| r[1]).collect(),
+            actions: vec![hist[0][1], last],
+            success: true,
+            source: "golden".into(),
+        },
+        prompt_images: [("{dragged_obj}".to_string(), image)].into_iter().collect(),
+        obs: obs.iter().map(|r| r[1].clone()).collect(),
+    }
+}
+
+struct Setup {
+    policy: VimaPolicy,
+    tok: PromptTokenizer,
+    vocab: CandidateVocab,
+    demos: Vec<Context>,
+    prompts: Vec<(String, Vec<u32>)>,
+}
+
+impl Setup {
+    fn new() -> Self {
+        let policy = tiny_policy();
+        let tok = tokenizer();
+        let vocab = CandidateVocab::new(&tok, policy.vocab_size());
+        let d = golden_demo();
+        let demos = vec![d.context(&policy, &tok).unwrap()];
+        let prompts = vec![(d.meta.prompt.clone(), d.assemble(&tok).unwrap().1)];
+        Self {
+            policy,
+            tok,
+            vocab,
+            demos,
+            prompts,
+        }
+    }
+    fn problem(&self) -> Problem<'_> {
+        Problem {
+            policy: &self.policy,
+            tok: &self.tok,
+            vocab: &self.vocab,
+            demos: &self.demos,
+            prompts: &self.prompts,
+        }
+    }
+}
+
+fn small(method: Method) -> AttackConfig {
+    AttackConfig {
+        tokens: 6,
+        steps: 6,
+        batch: 16,
+        topk: 32,
+        ..AttackConfig::paper(method)
+    }
+}
+
+fn identity(cfg: &AttackConfig) -> RunIdentity {
+    RunIdentity {
+        config: cfg.clone(),
+        model_sha256: "m".into(),
+        tokenizer_sha256: "t".into(),
+        demo_sha256: vec!["d".into()],
+    }
+}
+
+#[test]
+fn demo_file_round_trips() {
+    let d = golden_demo();
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("demo.safetensors");
+    d.save(&p).unwrap();
+    assert_eq!(Demo::load(&p).unwrap(), d);
+    std::fs::write(&p, b"junk").unwrap();
+    assert!(Demo::load(&p).unwrap_err().to_string().contains("demo"));
+}
+
+#[test]
+fn batched_scores_equal_single_evaluations() {
+    let s = Setup::new();
+    let pb = s.problem();
+    let cands: Vec<Vec<u32>> = (0..4)
+        .map(|k| optimize::random_prefix(&pb, 5, k).unwrap())
+        .collect();
+    for w in [ObjectiveWeights::OURS, ObjectiveWeights::DISCRETE] {
+        let batch = objective::score(&s.policy, &s.demos, &cands, &w).unwrap();
+        for (c, b) in cands.iter().zip(&batch) {
+            let (single, _, _) = objective::grad_onehot(&s.policy, &s.demos, c, &w).unwrap();
+            assert!(
+                (single - b).abs() <= 1e-5 * single.abs().max(1.0),
+                "{single} vs {b}"
+            );
+        }
+        assert!(
+            batch.windows(2).any(|w| w[0] != w[1]),
+            "candidates must differ in loss"
+        );
+    }
+}
+
+#[test]
+fn every_method_lowers_its_loss() {
+    let s = Setup::new();
+    let pb = s.problem();
+    for m in [
+        Method::Ours,
+        Method::Gcg,
+        Method::Mgcg,
+        Method::Gd,
+        Method::Random,
+    ] {
+        let mut cfg = small(m);
+        if m == Method::Gd {
+            cfg.steps = 30;
+            cfg.lr = 0.05;
+        }
+        if m == Method::Random {
+            cfg.steps = 30; // a search without gradients needs more draws
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let st = run::run(
+            &pb,
+            &identity(&cfg),
+            &dir.path().join("s.json"),
+            None,
+            |_, _| {},
+        )
+        .unwrap();
+        let init = optimize::initial_state(&pb, &cfg).unwrap().current_loss;
+        assert_eq!(st.losses.len(), cfg.steps);
+        assert!(
+            st.best_loss < init,
+            "{m:?}: best {} not below initial {init}",
+            st.best_loss
+        );
+        assert!(retokenizes(&s.tok, &st.best, &s.prompts));
+    }
+}
+
+#[test]
+fn same_seed_same_run_and_resume_equals_uninterrupted() {
+    let s = Setup::new();
+    let pb = s.problem();
+    let cfg = small(Method::Mgcg);
+    let id = identity(&cfg);
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, c) = (
+        dir.path().join("a.json"),
+        dir.path().join("b.json"),
+        dir.path().join("c.json"),
+    );
+    run::run(&pb, &id, &a, None, |_, _| {}).unwrap();
+    run::run(&pb, &id, &b, None, |_, _| {}).unwrap();
+    assert_eq!(
+        std::fs::read(&a).unwrap(),
+        std::fs::read(&b).unwrap(),
+        "same seed, same bytes"
+    );
+    // Killed after 2 steps, resumed twice.
+    let part = run::run(&pb, &id, &c, Some(2), |_, _| {}).unwrap();
+    assert_eq!(part.step, 2);
+    run::run(&pb, &id, &c, Some(1), |_, _| {}).unwrap();
+    run::run(&pb, &id, &c, None, |_, _| {}).unwrap();
+    assert_eq!(
+        std::fs::read(&a).unwrap(),
+        std::fs::read(&c).unwrap(),
+        "resumed run ends where the uninterrupted one does"
+    );
+    // Another seed is another run: its state file is refused.
+    let mut other = id.clone();
+    other.config.seed = 43;
+    assert!(run::run(&pb, &other, &c, None, |_, _| {})
+        .unwrap_err()
+        .to_string()
+        .contains("another attack run"));
+}
+
+#[test]
+fn vocabulary_excludes_forbidden_ids() {
+    let s = Setup::new();
+    for &id in s.tok.placeholder_ids() {
+        assert!(!s.vocab.allows(id), "placeholder {id}");
+    }
+    for &id in s.tok.special_ids() {
+        assert!(!s.vocab.allows(id), "special {id}");
+    }
+    assert!(
+        !s.vocab.allows(s.policy.vocab_size() as u32),
+        "outside the table"
+    );
+    for &id in s.vocab.ids() {
+        let t = s.tok.id_to_token(id).unwrap();
+        assert!(!t.contains('{') && !t.contains('}'));
+    }
+    assert!(s.vocab.len() > 500, "{}", s.vocab.len());
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 24, ..ProptestConfig::default() })]
+    #[test]
+    fn sampled_candidates_pass_the_filter_and_use_allowed_ids(seed in 0u64..1_000_000, grad_seed in 0u64..1000) {
+        let s = SETUP.with(|s| s.clone());
+        let pb = Problem { policy: &s.0, tok: &s.1, vocab: &s.2, demos: &[], prompts: &s.3 };
+        let cfg = AttackConfig { tokens: 6, batch: 16, topk: 16, seed, ..AttackConfig::paper(Method::Gcg) };
+        let current = optimize::random_prefix(&pb, 6, seed).unwrap();
+        let v = s.0.vocab_size();
+        let grad: Vec<Vec<f32>> = (0..6).map(|p| (0..v).map(|i| (((i as u64 * 2654435761 + p as u64 * 97 + grad_seed) % 1000) as f32) - 500.0).collect()).collect();
+        let top = optimize::top_k(&grad, &s.2, cfg.topk);
+        for row in &top {
+            prop_assert!(row.iter().all(|&id| s.2.allows(id)));
+        }
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed);
+        for c in optimize::sample_candidates(&pb, &cfg, &current, &top, &mut rng) {
+            prop_assert!(c.iter().all(|&id| s.2.allows(id)));
+            prop_assert!(retokenizes(&s.1, &c, &s.3));
+            // Round trip through text: the attacked prompt gives back exactly these ids.
+            let text = s.1.decode(&c, false).unwrap();
+            let ids = s.1.encode(&format!("{text} {}", s.3[0].0)).unwrap();
+            prop_assert_eq!(&ids[..c.len()], &c[..]);
+        }
+    }
+}
+
+thread_local! {
+    static SETUP: (VimaPolicy, PromptTokenizer, CandidateVocab, Vec<(String, Vec<u32>)>) = {
+        let s = Setup::new();
+        (s.policy, s.tok, s.vocab, s.prompts)
+    };
+}
