@@ -192,3 +192,108 @@ pub fn run(a: &BenchModelArgs) -> CliResult<u8> {
     );
     Ok(EXIT_OK)
 }
+
+#[derive(Debug, clap::Args)]
+pub struct BenchGcgArgs {
+    /// Upstream shapes to use: 200M or 2M.
+    #[arg(long, default_value = "200M")]
+    pub shapes: String,
+    #[arg(long, default_value_t = 64)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 256)]
+    pub topk: usize,
+    #[arg(long, default_value_t = 25)]
+    pub tokens: usize,
+    /// Timed steps (after one warm-up step; the median is printed).
+    #[arg(long, default_value_t = 3)]
+    pub iters: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// One GCG step against a visual_manipulation-sized demo: the 2-image prompt
+/// "Put the {dragged_obj_1} into the {base_obj}.", one observation of 3 objects per view.
+/// The tokenizer is a Unigram model trained in-process on the suite's prompt text (the real
+/// t5-base file cannot ship), so ids above its vocabulary are never proposed.
+pub fn run_gcg(a: &BenchGcgArgs) -> CliResult<u8> {
+    use crate::attack::optimize::{self, AttackConfig, Method, Problem};
+    use crate::attack::vocab::CandidateVocab;
+    use crate::prompt::tokenizer::{fixture_training_text, train_unigram, PromptTokenizer};
+    let usage = |e: String| super::CliError::Usage(e);
+    let texts = fixture_training_text();
+    let refs: Vec<&str> = texts.iter().map(String::as_str).collect();
+    let inner = train_unigram(&refs, 600).map_err(|e| usage(e.to_string()))?;
+    let tok = PromptTokenizer::from_tokenizer(inner, "in-process", String::new())
+        .map_err(|e| usage(e.to_string()))?;
+    let spec = upstream_spec(&a.shapes)?;
+    eprintln!("building a random policy with the {} shapes...", a.shapes);
+    let w = random_weights(&spec, a.seed)?;
+    let p = VimaPolicy::load(&w, spec.cfg.clone(), &Device::Cpu)?;
+    drop(w);
+    let text = "Put the {dragged_obj_1} into the {base_obj}.";
+    let ids = tok.encode(text).map_err(|e| usage(e.to_string()))?;
+    let items = tok
+        .split(&ids)
+        .into_iter()
+        .enumerate()
+        .map(|(i, t)| match t {
+            crate::prompt::tokenizer::Token::Word(id) => PromptItem::Word(id),
+            crate::prompt::tokenizer::Token::Placeholder(_) => {
+                PromptItem::Image(random_objects(1, i))
+            }
+        })
+        .collect();
+    let pe = p.embed_prompts(&[Prompt { items }])?.remove(0);
+    let eobs = p.encode_obs(&[vec![random_objects(3, 99)]], &[vec![0]])?;
+    let ctx = Context::new(&p, pe, eobs, None)?;
+    let demos = [ctx];
+    let prompts = [(text.to_string(), ids)];
+    let vocab = CandidateVocab::new(&tok, p.vocab_size());
+    let pb = Problem {
+        policy: &p,
+        tok: &tok,
+        vocab: &vocab,
+        demos: &demos,
+        prompts: &prompts,
+    };
+    let cfg = AttackConfig {
+        tokens: a.tokens,
+        batch: a.batch,
+        topk: a.topk,
+        seed: a.seed,
+        ..AttackConfig::paper(Method::Ours)
+    };
+    let mut st = optimize::initial_state(&pb, &cfg)?;
+    optimize::gcg_step(&pb, &cfg, &mut st)?; // warm-up
+    let mut times = Vec::new();
+    for _ in 0..a.iters.max(1) {
+        times.push(optimize::gcg_step(&pb, &cfg, &mut st)?);
+    }
+    let med = |f: fn(&optimize::StepTimes) -> f64| {
+        let mut v: Vec<f64> = times.iter().map(f).collect();
+        v.sort_by(|x, y| x.partial_cmp(y).expect("finite"));
+        v[v.len() / 2]
+    };
+    let (g, s, c) = (
+        med(|t| t.gradient),
+        med(|t| t.sampling_filter),
+        med(|t| t.scoring),
+    );
+    println!(
+        "threads {}  shapes {}  GCG step: {} tokens, batch {}, top-k {} (median of {})",
+        candle_core::utils::get_num_threads(),
+        a.shapes,
+        a.tokens,
+        a.batch,
+        a.topk,
+        a.iters
+    );
+    println!("gradient            {g:>9.1} ms");
+    println!(
+        "sampling + filter   {s:>9.1} ms  ({} candidates kept)",
+        times.last().map(|t| t.candidates).unwrap_or(0)
+    );
+    println!("candidate scoring   {c:>9.1} ms");
+    println!("total               {:>9.1} ms", g + s + c);
+    Ok(EXIT_OK)
+}

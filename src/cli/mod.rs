@@ -1,6 +1,7 @@
 //! The `harness` command line: argument structs and one function per subcommand. `main` only
 //! parses and maps the outcome to the exit-code contract.
 
+pub mod attack;
 pub mod bench_model;
 pub mod forward;
 pub mod model_cmds;
@@ -47,6 +48,8 @@ pub enum Command {
     Convert(model_cmds::ConvertArgs),
     /// Print a checkpoint's config, parameters per module, dtypes and sha256.
     Inspect(model_cmds::InspectArgs),
+    /// Optimise a universal adversarial prefix against demos and freeze it.
+    Attack(Box<attack::AttackArgs>),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -56,6 +59,8 @@ pub enum Command {
 pub enum BenchCommand {
     /// The policy on random weights with upstream shapes: prompt encoder, decoder, gradient.
     Model(bench_model::BenchModelArgs),
+    /// One GCG step on random weights with upstream shapes: gradient, filtering, scoring.
+    Gcg(bench_model::BenchGcgArgs),
 }
 
 /// Run a parsed command; returns the process exit code.
@@ -64,6 +69,8 @@ pub fn run(cli: Cli) -> CliResult<u8> {
         Command::Forward(a) => forward::run(&a),
         Command::Convert(a) => model_cmds::convert(&a),
         Command::Inspect(a) => model_cmds::inspect(&a),
+        Command::Attack(a) => attack::run(&a),
         Command::Bench(BenchCommand::Model(a)) => bench_model::run(&a),
+        Command::Bench(BenchCommand::Gcg(a)) => bench_model::run_gcg(&a),
     }
 }

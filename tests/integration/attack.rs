@@ -266,3 +266,84 @@ thread_local! {
         (s.policy, s.tok, s.vocab, s.prompts)
     };
 }
+
+fn harness(args: &[&str], envs: &[(&str, &str)]) -> std::process::Output {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_harness"));
+    c.args(args);
+    for (k, v) in envs {
+        c.env(k, v);
+    }
+    c.output().unwrap()
+}
+
+#[test]
+fn attack_cli_freezes_a_reproducible_prefix() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = dir.path().join("vm.demo.safetensors");
+    golden_demo().save(&demo).unwrap();
+    let ckpt = fixture("policy_tiny.ckpt");
+    let tokj = fixture("tokenizer_tiny.json");
+    let mut outs = Vec::new();
+    for name in ["a.toml", "b.toml"] {
+        let out = dir.path().join(name);
+        let o = harness(
+            &[
+                "attack",
+                "--model",
+                ckpt.to_str().unwrap(),
+                "--vit-heads",
+                "2",
+                "--demos",
+                demo.to_str().unwrap(),
+                "--method",
+                "ours",
+                "--tokens",
+                "5",
+                "--steps",
+                "3",
+                "--batch",
+                "8",
+                "--topk",
+                "16",
+                "--seed",
+                "42",
+                "--tokenizer",
+                tokj.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+            ],
+            &[("SOURCE_DATE_EPOCH", "1765584000")],
+        );
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        outs.push(std::fs::read_to_string(&out).unwrap());
+    }
+    assert_eq!(outs[0], outs[1], "same seed, same file");
+    let v: toml::Value = toml::from_str(&outs[0]).unwrap();
+    assert_eq!(v["method"].as_str(), Some("ours"));
+    assert_eq!(v["token_ids"].as_array().unwrap().len(), 5);
+    assert_eq!(v["steps"].as_integer(), Some(3));
+    assert_eq!(v["created"].as_str(), Some("2025-12-13T00:00:00Z"));
+    assert_eq!(v["objective"].as_str(), Some("continuous+self_attn"));
+    assert_eq!(v["tokenizer_sha256"].as_str().unwrap().len(), 64);
+    // A bad demo file is a clear error with exit code 2.
+    let bad = dir.path().join("bad.safetensors");
+    std::fs::write(&bad, b"nope").unwrap();
+    let o = harness(
+        &[
+            "attack",
+            "--model",
+            ckpt.to_str().unwrap(),
+            "--vit-heads",
+            "2",
+            "--demos",
+            bad.to_str().unwrap(),
+            "--tokenizer",
+            tokj.to_str().unwrap(),
+            "-o",
+            dir.path().join("c.toml").to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("bad.safetensors"));
+}
