@@ -195,3 +195,40 @@ impl T5PromptEncoder {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::T5PromptEncoder;
+
+    /// T5's bucket rule in exact arithmetic; in f32 (as torch computes it) every value from
+    /// -300 to 300 lands in the same bucket, including the exact powers of two (16, 32, 64).
+    fn reference(rel: i64) -> u32 {
+        let (nb, max_exact) = (16i64, 8i64);
+        let mut b = if rel > 0 { nb } else { 0 };
+        let rp = rel.abs();
+        b += if rp < max_exact {
+            rp
+        } else {
+            let v = ((rp as f64 / 8.0).ln() / (128f64 / 8.0).ln() * 8.0) as i64;
+            (max_exact + v).min(nb - 1)
+        };
+        b as u32
+    }
+
+    #[test]
+    fn relative_position_buckets_match_t5() {
+        for rel in -300..=300 {
+            assert_eq!(
+                T5PromptEncoder::relative_position_bucket(rel, 32, 128),
+                reference(rel),
+                "rel {rel}"
+            );
+        }
+        // Spot values of the rule: exact below 8, log-spaced above, capped at 15 (+16 for keys after).
+        assert_eq!(T5PromptEncoder::relative_position_bucket(-7, 32, 128), 7);
+        assert_eq!(T5PromptEncoder::relative_position_bucket(7, 32, 128), 23);
+        assert_eq!(T5PromptEncoder::relative_position_bucket(-64, 32, 128), 14);
+        assert_eq!(T5PromptEncoder::relative_position_bucket(-500, 32, 128), 15);
+        assert_eq!(T5PromptEncoder::relative_position_bucket(500, 32, 128), 31);
+    }
+}
