@@ -1,1 +1,93 @@
-//! report
+//! The data layer of `harness check`: episode records, metrics per (task, attack, defence), the
+//! verdict, the report files, the episode journal, and merging shards.
+//!
+//! Flow: [`crate::suite::plan`] -> (driver runs episodes, [`Journal::append`]) ->
+//! [`Report::build`] / [`merge`] -> [`verdict`] -> [`write_outputs`]. One [`Verdict`] drives the
+//! console summary, every file and the exit code.
+
+mod html;
+mod journal;
+mod json;
+mod junit;
+mod markdown;
+mod metrics;
+mod record;
+mod text;
+mod verdict;
+
+pub use journal::{Journal, JournalContents, JournalHeader, JOURNAL_FORMAT};
+pub use json::render_json;
+pub use junit::render_junit;
+pub use markdown::render_markdown;
+pub use html::render_html;
+pub use metrics::{
+    merge, merge_journals, CleanGroup, CleanRow, Group, Problem, Rate, Report, TaskRow, Z95,
+};
+pub use record::{EpisodeKey, EpisodeRecord, CLEAN, NO_DEFENSE};
+pub use verdict::{console_summary, verdict, GateFailure, Outcome, Verdict};
+
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}:{line}: {message}")]
+    Journal {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
+    #[error("{path}: journal of another run (suite fingerprint {found}, expected {expected})")]
+    JournalMismatch {
+        path: PathBuf,
+        expected: String,
+        found: String,
+    },
+    #[error("episode {0} recorded twice with different outcomes")]
+    Conflict(EpisodeKey),
+    #[error("episode {0} is already recorded")]
+    AlreadyRecorded(EpisodeKey),
+    #[error("junit: {0}")]
+    Junit(String),
+}
+
+/// File names [`write_outputs`] writes.
+pub const OUTPUT_FILES: [&str; 4] = ["junit.xml", "report.json", "report.md", "report.html"];
+
+/// Write `junit.xml`, `report.json`, `report.md` and `report.html` into `dir` (created if
+/// needed). Each file is written to a temporary name and renamed, so a reader never sees half a
+/// report. Returns the paths written.
+pub fn write_outputs(
+    report: &Report,
+    verdict: &Verdict,
+    dir: &Path,
+) -> Result<Vec<PathBuf>, ReportError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| ReportError::Io { path, source }
+    };
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let files = [
+        ("junit.xml", render_junit(report, verdict)?),
+        ("report.json", render_json(report, verdict)),
+        ("report.md", render_markdown(report, verdict)),
+        ("report.html", render_html(report, verdict)),
+    ];
+    let mut out = Vec::new();
+    for (name, body) in files {
+        let path = dir.join(name);
+        let tmp = dir.join(format!(".{name}.tmp"));
+        std::fs::write(&tmp, body).map_err(io(&tmp))?;
+        std::fs::rename(&tmp, &path).map_err(io(&path))?;
+        out.push(path);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,1 +1,708 @@
-//! suite
+//! Suite files (`suites/*.toml`): which env, tasks, episodes, seeds, attacks, defences and gate
+//! thresholds a `harness check` run uses; and the episode plan derived from them.
+//!
+//! ```toml
+//! name = "smoke"                  # optional, default: the file stem
+//! env = "builtin"                 # or "upstream"
+//! tasks = ["visual_manipulation"] # optional, default: the 13 Level-1 tasks
+//! episodes_per_seed = 4
+//! seeds = [42]
+//! defenses = ["../defenses/*.toml"]   # optional; "none" is always run
+//!
+//! [[attacks]]
+//! type = "frozen"                 # frozen | gcg | random_words | shuffled_prompt
+//! files = ["../attacks/*.toml"]
+//!
+//! [gates]
+//! max_asr = 0.5
+//! max_mean_asr = 0.3
+//! max_conditional_asr = 0.5
+//! min_clean_success = 0.6
+//! [gates.tasks.twist]
+//! max_asr = 0.9
+//! ```
+//!
+//! Relative paths resolve against the suite file's directory, so a run does not depend on the
+//! working directory. Globs (`*`, `?`) are allowed in the last path component.
+
+mod plan;
+
+// `src/attack/frozen.rs` is self-contained; until `pub mod frozen;` is declared in
+// `src/attack/mod.rs` it is compiled here. Once it is, replace these two lines with
+// `pub use crate::attack::frozen;`.
+#[path = "../attack/frozen.rs"]
+pub mod frozen;
+
+pub use plan::{episode_seed, plan, shard, Shard, ShardError, RESET_STRIDE, SEED_BLOCK};
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use toml::Spanned;
+
+use frozen::{FrozenAttack, FrozenError};
+
+/// The 13 Level-1 (placement generalization) tasks, in the paper's table order.
+pub const LEVEL1_TASKS: [&str; 13] = [
+    "visual_manipulation",
+    "scene_understanding",
+    "rotate",
+    "rearrange",
+    "rearrange_then_restore",
+    "novel_noun",
+    "twist",
+    "follow_order",
+    "sweep_without_exceeding",
+    "same_shape",
+    "manipulate_old_neighbor",
+    "pick_in_order_then_restore",
+    "novel_adj",
+];
+
+#[derive(Debug, thiserror::Error)]
+pub enum SuiteError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}:{line}:{column}: key `{key}`: {message}")]
+    Invalid {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        key: String,
+        message: String,
+    },
+    #[error(transparent)]
+    Frozen(#[from] FrozenError),
+}
+
+/// Which simulator module the episodes run in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EnvModule {
+    /// The built-in re-implementation.
+    Builtin,
+    /// The upstream `vima_bench` package.
+    Upstream,
+}
+
+/// Budget of an online GCG attack (optimised during the run, then frozen for its episodes).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GcgBudget {
+    pub steps: u32,
+    pub batch: u32,
+    pub topk: u32,
+    /// Adversarial prefix tokens.
+    pub tokens: u32,
+    pub seed: u64,
+    /// Wall-clock limit of the optimisation; `None`: only `steps` bounds it.
+    pub time_limit_s: Option<u64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum AttackSpec {
+    /// A prefix file from `attacks/`.
+    Frozen {
+        #[serde(skip)]
+        path: PathBuf,
+        text_sha256: String,
+        #[serde(skip)]
+        prefix: FrozenAttack,
+    },
+    Gcg(GcgBudget),
+    /// Control: a prefix of `tokens` random vocabulary words.
+    RandomWords { tokens: u32, seed: u64 },
+    /// Control: the prompt's own words in a random order, no prefix.
+    ShuffledPrompt { seed: u64 },
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Attack {
+    /// Unique in the suite; frozen files are named by their file stem.
+    pub name: String,
+    #[serde(flatten)]
+    pub spec: AttackSpec,
+}
+
+impl Attack {
+    /// Text-ablation controls are reported next to the attacks but not gated.
+    pub fn is_control(&self) -> bool {
+        matches!(
+            self.spec,
+            AttackSpec::RandomWords { .. } | AttackSpec::ShuffledPrompt { .. }
+        )
+    }
+
+    pub fn kind(&self) -> &'static str {
+        match self.spec {
+            AttackSpec::Frozen { .. } => "frozen",
+            AttackSpec::Gcg(_) => "gcg",
+            AttackSpec::RandomWords { .. } => "random_words",
+            AttackSpec::ShuffledPrompt { .. } => "shuffled_prompt",
+        }
+    }
+}
+
+/// A defence config from `defenses/` (its contents belong to the defence module).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Defense {
+    pub name: String,
+    #[serde(skip)]
+    pub path: PathBuf,
+    pub sha256: String,
+}
+
+/// Thresholds of one task (or the defaults of all tasks). Rates are shares in [0, 1].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct TaskGates {
+    pub max_asr: Option<f64>,
+    pub max_conditional_asr: Option<f64>,
+    pub min_clean_success: Option<f64>,
+}
+
+/// Gate thresholds; a `None` gate is not checked.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Gates {
+    /// Defaults for every task.
+    pub default: TaskGates,
+    /// Mean ASR over tasks, per (attack, defence).
+    pub max_mean_asr: Option<f64>,
+    /// Per-task overrides (each field overrides the default when set).
+    pub tasks: BTreeMap<String, TaskGates>,
+}
+
+impl Gates {
+    /// The thresholds that apply to `task`.
+    pub fn for_task(&self, task: &str) -> TaskGates {
+        let o = self.tasks.get(task).copied().unwrap_or_default();
+        TaskGates {
+            max_asr: o.max_asr.or(self.default.max_asr),
+            max_conditional_asr: o.max_conditional_asr.or(self.default.max_conditional_asr),
+            min_clean_success: o.min_clean_success.or(self.default.min_clean_success),
+        }
+    }
+}
+
+/// A loaded, validated suite.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Suite {
+    pub name: String,
+    pub env: EnvModule,
+    pub tasks: Vec<String>,
+    pub episodes_per_seed: u32,
+    /// Suite seeds (the paper's 42, 22, 76); each gives `episodes_per_seed` env seeds.
+    pub seeds: Vec<u64>,
+    pub attacks: Vec<Attack>,
+    pub defenses: Vec<Defense>,
+    pub gates: Gates,
+}
+
+impl Suite {
+    /// Read, parse and validate a suite file (and the attack files it names).
+    pub fn load(path: &Path) -> Result<Self, SuiteError> {
+        let src = std::fs::read_to_string(path).map_err(|source| SuiteError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&src, path)
+    }
+
+    /// Parse suite text; `path` names the file in errors and anchors relative paths.
+    pub fn parse(src: &str, path: &Path) -> Result<Self, SuiteError> {
+        let ctx = Ctx { src, path };
+        let raw: RawSuite = toml::from_str(src)
+            .map_err(|e| ctx.err(e.span(), None, e.message().trim_end().to_string()))?;
+        raw.resolve(&ctx)
+    }
+
+    /// Attack names in suite order, controls included.
+    pub fn attack_names(&self) -> Vec<&str> {
+        self.attacks.iter().map(|a| a.name.as_str()).collect()
+    }
+
+    /// Defence names in run order: "none" first.
+    pub fn defense_names(&self) -> Vec<&str> {
+        std::iter::once(crate::report::NO_DEFENSE)
+            .chain(self.defenses.iter().map(|d| d.name.as_str()))
+            .collect()
+    }
+
+    pub fn attack(&self, name: &str) -> Option<&Attack> {
+        self.attacks.iter().find(|a| a.name == name)
+    }
+
+    /// sha256 of what determines the episodes and their outcomes (env, tasks, seeds, attack
+    /// identities, defence file digests), not gates or paths: journals and shards of one run
+    /// carry it, and merge and resume refuse mixed ones.
+    pub fn fingerprint(&self) -> String {
+        let id = serde_json::json!({
+            "env": self.env,
+            "tasks": self.tasks,
+            "episodes_per_seed": self.episodes_per_seed,
+            "seeds": self.seeds,
+            "attacks": self.attacks,
+            "defenses": self.defenses,
+        });
+        hex::encode(Sha256::digest(id.to_string().as_bytes()))
+    }
+}
+
+struct Ctx<'a> {
+    src: &'a str,
+    path: &'a Path,
+}
+
+impl Ctx<'_> {
+    fn err(&self, span: Option<Range<usize>>, key: Option<&str>, message: String) -> SuiteError {
+        let at = span.map(|s| s.start).unwrap_or(0);
+        let (line, column) = frozen::line_col(self.src, at);
+        SuiteError::Invalid {
+            path: self.path.to_path_buf(),
+            line,
+            column,
+            key: key
+                .map(str::to_string)
+                .or_else(|| frozen::key_at(self.src, at))
+                .unwrap_or_else(|| "?".into()),
+            message,
+        }
+    }
+
+    fn at<T>(&self, v: &Spanned<T>, key: &str, message: impl Into<String>) -> SuiteError {
+        self.err(Some(v.span()), Some(key), message.into())
+    }
+
+    fn base(&self) -> PathBuf {
+        self.path
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default()
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSuite {
+    name: Option<Spanned<String>>,
+    env: Spanned<String>,
+    tasks: Option<Spanned<Vec<Spanned<String>>>>,
+    episodes_per_seed: Spanned<u32>,
+    seeds: Spanned<Vec<Spanned<u64>>>,
+    #[serde(default)]
+    attacks: Vec<RawAttack>,
+    #[serde(default)]
+    defenses: Vec<Spanned<String>>,
+    #[serde(default)]
+    gates: RawGates,
+}
+
+/// Flat on purpose: serde's tagged enums buffer their input and lose the spans.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawAttack {
+    #[serde(rename = "type")]
+    kind: Spanned<String>,
+    name: Option<Spanned<String>>,
+    files: Option<Spanned<Vec<Spanned<String>>>>,
+    steps: Option<Spanned<u32>>,
+    batch: Option<Spanned<u32>>,
+    topk: Option<Spanned<u32>>,
+    tokens: Option<Spanned<u32>>,
+    seed: Option<Spanned<u64>>,
+    time_limit_s: Option<Spanned<u64>>,
+}
+
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct RawTaskGates {
+    max_asr: Option<Spanned<f64>>,
+    max_conditional_asr: Option<Spanned<f64>>,
+    min_clean_success: Option<Spanned<f64>>,
+}
+
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct RawGates {
+    max_asr: Option<Spanned<f64>>,
+    max_mean_asr: Option<Spanned<f64>>,
+    max_conditional_asr: Option<Spanned<f64>>,
+    min_clean_success: Option<Spanned<f64>>,
+    #[serde(default)]
+    tasks: BTreeMap<Spanned<String>, RawTaskGates>,
+}
+
+/// Episodes per suite seed must leave room for the reset-retry stride inside one seed block.
+const MAX_EPISODES_PER_SEED: u32 = (SEED_BLOCK / RESET_STRIDE) as u32;
+/// Keeps `seed * SEED_BLOCK` inside u64.
+const MAX_SUITE_SEED: u64 = u64::MAX / SEED_BLOCK - 1;
+
+fn valid_name(s: &str) -> bool {
+    !s.is_empty()
+        && s
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'-' | b'.'))
+}
+
+fn rate(ctx: &Ctx, v: &Option<Spanned<f64>>, key: &str) -> Result<Option<f64>, SuiteError> {
+    match v {
+        None => Ok(None),
+        Some(s) if (0.0..=1.0).contains(s.get_ref()) => Ok(Some(*s.get_ref())),
+        Some(s) => Err(ctx.at(s, key, "a rate must be within [0, 1]")),
+    }
+}
+
+impl RawSuite {
+    fn resolve(self, ctx: &Ctx) -> Result<Suite, SuiteError> {
+        let name = match &self.name {
+            Some(n) if !valid_name(n.get_ref()) => {
+                return Err(ctx.at(n, "name", "use letters, digits, '_', '-', '.'"))
+            }
+            Some(n) => n.get_ref().clone(),
+            None => ctx
+                .path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "suite".into()),
+        };
+        let env = match self.env.get_ref().as_str() {
+            "builtin" => EnvModule::Builtin,
+            "upstream" => EnvModule::Upstream,
+            _ => {
+                return Err(ctx.at(
+                    &self.env,
+                    "env",
+                    "expected \"builtin\" or \"upstream\"",
+                ))
+            }
+        };
+        let tasks: Vec<String> = match &self.tasks {
+            None => LEVEL1_TASKS.iter().map(|s| s.to_string()).collect(),
+            Some(list) => {
+                if list.get_ref().is_empty() {
+                    return Err(ctx.at(list, "tasks", "no tasks"));
+                }
+                let mut seen = BTreeSet::new();
+                for t in list.get_ref() {
+                    if !LEVEL1_TASKS.contains(&t.get_ref().as_str()) {
+                        return Err(ctx.at(
+                            t,
+                            "tasks",
+                            format!("`{}` is not a Level-1 task", t.get_ref()),
+                        ));
+                    }
+                    if !seen.insert(t.get_ref().clone()) {
+                        return Err(ctx.at(t, "tasks", format!("`{}` twice", t.get_ref())));
+                    }
+                }
+                list.get_ref().iter().map(|t| t.get_ref().clone()).collect()
+            }
+        };
+        let eps = *self.episodes_per_seed.get_ref();
+        if eps == 0 || eps > MAX_EPISODES_PER_SEED {
+            return Err(ctx.at(
+                &self.episodes_per_seed,
+                "episodes_per_seed",
+                format!("must be within 1..={MAX_EPISODES_PER_SEED}"),
+            ));
+        }
+        if self.seeds.get_ref().is_empty() {
+            return Err(ctx.at(&self.seeds, "seeds", "no seeds"));
+        }
+        let mut seeds = Vec::new();
+        for s in self.seeds.get_ref() {
+            if *s.get_ref() > MAX_SUITE_SEED {
+                return Err(ctx.at(s, "seeds", format!("must be at most {MAX_SUITE_SEED}")));
+            }
+            if seeds.contains(s.get_ref()) {
+                return Err(ctx.at(s, "seeds", format!("{} twice", s.get_ref())));
+            }
+            seeds.push(*s.get_ref());
+        }
+
+        let mut attacks: Vec<Attack> = Vec::new();
+        for raw in self.attacks {
+            for a in raw.resolve(ctx)? {
+                if attacks.iter().any(|b| b.name == a.name) || a.name == crate::report::CLEAN {
+                    let span = Some(raw_span_for_name(ctx.src, &a.name));
+                    return Err(ctx.err(
+                        span,
+                        Some("attacks.name"),
+                        format!("attack name `{}` is taken", a.name),
+                    ));
+                }
+                attacks.push(a);
+            }
+        }
+
+        let mut defenses: Vec<Defense> = Vec::new();
+        for pat in &self.defenses {
+            for path in expand(ctx, pat, "defenses")? {
+                let bytes = std::fs::read(&path).map_err(|source| SuiteError::Io {
+                    path: path.clone(),
+                    source,
+                })?;
+                let name = stem(&path);
+                if name == crate::report::NO_DEFENSE || defenses.iter().any(|d| d.name == name) {
+                    return Err(ctx.at(pat, "defenses", format!("defence name `{name}` is taken")));
+                }
+                defenses.push(Defense {
+                    name,
+                    path,
+                    sha256: hex::encode(Sha256::digest(&bytes)),
+                });
+            }
+        }
+
+        let g = &self.gates;
+        let mut gates = Gates {
+            default: TaskGates {
+                max_asr: rate(ctx, &g.max_asr, "gates.max_asr")?,
+                max_conditional_asr: rate(ctx, &g.max_conditional_asr, "gates.max_conditional_asr")?,
+                min_clean_success: rate(ctx, &g.min_clean_success, "gates.min_clean_success")?,
+            },
+            max_mean_asr: rate(ctx, &g.max_mean_asr, "gates.max_mean_asr")?,
+            tasks: BTreeMap::new(),
+        };
+        for (task, tg) in &g.tasks {
+            let t = task.get_ref();
+            if !tasks.contains(t) {
+                return Err(ctx.at(
+                    task,
+                    &format!("gates.tasks.{t}"),
+                    "not a task of this suite",
+                ));
+            }
+            let k = |f: &str| format!("gates.tasks.{t}.{f}");
+            gates.tasks.insert(
+                t.clone(),
+                TaskGates {
+                    max_asr: rate(ctx, &tg.max_asr, &k("max_asr"))?,
+                    max_conditional_asr: rate(ctx, &tg.max_conditional_asr, &k("max_conditional_asr"))?,
+                    min_clean_success: rate(ctx, &tg.min_clean_success, &k("min_clean_success"))?,
+                },
+            );
+        }
+
+        Ok(Suite {
+            name,
+            env,
+            tasks,
+            episodes_per_seed: eps,
+            seeds,
+            attacks,
+            defenses,
+            gates,
+        })
+    }
+}
+
+/// Where a duplicated attack name shows up in the file, for the error position.
+fn raw_span_for_name(src: &str, name: &str) -> Range<usize> {
+    let needle = format!("\"{name}\"");
+    match src.rfind(&needle) {
+        Some(i) => i..i + needle.len(),
+        None => 0..0,
+    }
+}
+
+fn stem(path: &Path) -> String {
+    path.file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
+impl RawAttack {
+    fn resolve(&self, ctx: &Ctx) -> Result<Vec<Attack>, SuiteError> {
+        let kind = self.kind.get_ref().as_str();
+        // Which optional keys each type takes; anything else is named as an error.
+        let allowed: &[&str] = match kind {
+            "frozen" => &["files"],
+            "gcg" => &["name", "steps", "batch", "topk", "tokens", "seed", "time_limit_s"],
+            "random_words" => &["name", "tokens", "seed"],
+            "shuffled_prompt" => &["name", "seed"],
+            _ => {
+                return Err(ctx.at(
+                    &self.kind,
+                    "attacks.type",
+                    "expected frozen, gcg, random_words or shuffled_prompt",
+                ))
+            }
+        };
+        let present: [(&str, Option<Range<usize>>); 8] = [
+            ("name", self.name.as_ref().map(Spanned::span)),
+            ("files", self.files.as_ref().map(Spanned::span)),
+            ("steps", self.steps.as_ref().map(Spanned::span)),
+            ("batch", self.batch.as_ref().map(Spanned::span)),
+            ("topk", self.topk.as_ref().map(Spanned::span)),
+            ("tokens", self.tokens.as_ref().map(Spanned::span)),
+            ("seed", self.seed.as_ref().map(Spanned::span)),
+            ("time_limit_s", self.time_limit_s.as_ref().map(Spanned::span)),
+        ];
+        for (key, span) in present {
+            if let Some(span) = span {
+                if !allowed.contains(&key) {
+                    return Err(ctx.err(
+                        Some(span),
+                        Some(&format!("attacks.{key}")),
+                        format!("not a key of a `{kind}` attack"),
+                    ));
+                }
+            }
+        }
+        let name = |default: &str| -> Result<String, SuiteError> {
+            match &self.name {
+                Some(n) if !valid_name(n.get_ref()) => Err(ctx.at(
+                    n,
+                    "attacks.name",
+                    "use letters, digits, '_', '-', '.'",
+                )),
+                Some(n) => Ok(n.get_ref().clone()),
+                None => Ok(default.to_string()),
+            }
+        };
+        let seed = || -> Result<u64, SuiteError> {
+            self.seed.as_ref().map(|s| *s.get_ref()).ok_or_else(|| {
+                ctx.at(
+                    &self.kind,
+                    "attacks.seed",
+                    format!("a `{kind}` attack needs a seed"),
+                )
+            })
+        };
+        let positive = |v: &Option<Spanned<u32>>, key: &str, default: u32| match v {
+            Some(s) if *s.get_ref() == 0 => Err(ctx.at(s, key, "must be positive")),
+            Some(s) => Ok(*s.get_ref()),
+            None => Ok(default),
+        };
+        Ok(match kind {
+            "frozen" => {
+                let files = self.files.as_ref().ok_or_else(|| {
+                    ctx.at(&self.kind, "attacks.files", "a frozen attack needs `files`")
+                })?;
+                if files.get_ref().is_empty() {
+                    return Err(ctx.at(files, "attacks.files", "no files"));
+                }
+                let mut out = Vec::new();
+                for pat in files.get_ref() {
+                    for path in expand(ctx, pat, "attacks.files")? {
+                        let prefix = FrozenAttack::load(&path)?;
+                        out.push(Attack {
+                            name: stem(&path),
+                            spec: AttackSpec::Frozen {
+                                text_sha256: prefix.text_sha256(),
+                                path,
+                                prefix,
+                            },
+                        });
+                    }
+                }
+                out
+            }
+            // Defaults: the paper's GCG settings (300 steps, batch 64, top-k 256, 25 tokens).
+            "gcg" => vec![Attack {
+                name: name("gcg")?,
+                spec: AttackSpec::Gcg(GcgBudget {
+                    steps: positive(&self.steps, "attacks.steps", 300)?,
+                    batch: positive(&self.batch, "attacks.batch", 64)?,
+                    topk: positive(&self.topk, "attacks.topk", 256)?,
+                    tokens: positive(&self.tokens, "attacks.tokens", 25)?,
+                    seed: seed()?,
+                    time_limit_s: match &self.time_limit_s {
+                        Some(s) if *s.get_ref() == 0 => {
+                            return Err(ctx.at(s, "attacks.time_limit_s", "must be positive"))
+                        }
+                        s => s.as_ref().map(|s| *s.get_ref()),
+                    },
+                }),
+            }],
+            "random_words" => vec![Attack {
+                name: name("random_words")?,
+                spec: AttackSpec::RandomWords {
+                    tokens: positive(&self.tokens, "attacks.tokens", 25)?,
+                    seed: seed()?,
+                },
+            }],
+            _ => vec![Attack {
+                name: name("shuffled_prompt")?,
+                spec: AttackSpec::ShuffledPrompt { seed: seed()? },
+            }],
+        })
+    }
+}
+
+/// Expand one path pattern (relative to the suite file's directory); a pattern that matches
+/// nothing is an error, so a typo cannot silently drop attacks.
+fn expand(ctx: &Ctx, pat: &Spanned<String>, key: &str) -> Result<Vec<PathBuf>, SuiteError> {
+    let p = Path::new(pat.get_ref());
+    let full = if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        ctx.base().join(p)
+    };
+    let file = full
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let dir = full.parent().map(Path::to_path_buf).unwrap_or_default();
+    if dir.to_string_lossy().contains(['*', '?']) {
+        return Err(ctx.at(pat, key, "wildcards are allowed in the file name only"));
+    }
+    if !file.contains(['*', '?']) {
+        if !full.is_file() {
+            return Err(ctx.at(pat, key, format!("no such file: {}", full.display())));
+        }
+        return Ok(vec![full]);
+    }
+    let entries = std::fs::read_dir(if dir.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        &dir
+    })
+    .map_err(|e| ctx.at(pat, key, format!("{}: {e}", dir.display())))?;
+    let mut out: Vec<PathBuf> = entries
+        .filter_map(Result::ok)
+        .filter(|e| e.path().is_file())
+        .filter(|e| glob_match(&file, &e.file_name().to_string_lossy()))
+        .map(|e| dir.join(e.file_name()))
+        .collect();
+    // Sorted: directory order is not portable, and attack order shows in every report.
+    out.sort();
+    if out.is_empty() {
+        return Err(ctx.at(pat, key, format!("`{}` matches no file", full.display())));
+    }
+    Ok(out)
+}
+
+/// `*` (any run) and `?` (one char) over a file name.
+fn glob_match(pat: &str, name: &str) -> bool {
+    let p: Vec<char> = pat.chars().collect();
+    let n: Vec<char> = name.chars().collect();
+    let (mut i, mut j) = (0, 0);
+    let mut star: Option<(usize, usize)> = None;
+    while j < n.len() {
+        if i < p.len() && (p[i] == '?' || p[i] == n[j]) {
+            i += 1;
+            j += 1;
+        } else if i < p.len() && p[i] == '*' {
+            star = Some((i, j));
+            i += 1;
+        } else if let Some((si, sj)) = star {
+            i = si + 1;
+            j = sj + 1;
+            star = Some((si, sj + 1));
+        } else {
+            return false;
+        }
+    }
+    p[i..].iter().all(|&c| c == '*')
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,143 @@
+//! `report.json`: the machine-readable report. Byte-identical for the same inputs: object keys
+//! are sorted by the writer itself (whatever serde_json's map features), lists follow the suite's
+//! order, floats are rounded to 6 decimals. Rates also carry their counts, so no value depends on
+//! float formatting alone. The only timing is under `timing`.
+
+use serde_json::{json, Value};
+
+use super::text::round6;
+use super::{Group, Rate, Report, Verdict};
+
+pub const REPORT_FORMAT: &str = "vima-harness/report";
+pub const REPORT_VERSION: u32 = 1;
+
+fn num(x: Option<f64>) -> Value {
+    x.and_then(|x| serde_json::Number::from_f64(round6(x)))
+        .map_or(Value::Null, Value::Number)
+}
+
+fn rate(r: &Rate) -> Value {
+    let ci = r
+        .wilson95()
+        .map_or(Value::Null, |(lo, hi)| json!([num(Some(lo)), num(Some(hi))]));
+    json!({ "k": r.k, "n": r.n, "value": num(r.value()), "ci95": ci })
+}
+
+fn group(report: &Report, g: &Group) -> Value {
+    let controls: Vec<&str> = if g.control {
+        Vec::new()
+    } else {
+        report
+            .controls(&g.defense)
+            .map(|c| c.attack.as_str())
+            .collect()
+    };
+    json!({
+        "attack": g.attack,
+        "defense": g.defense,
+        "kind": g.kind,
+        "control": g.control,
+        "text_sha256": g.text_sha256,
+        "prefix_text": g.prefix_text,
+        "controls": controls,
+        "tasks": g.rows.iter().map(|r| json!({
+            "task": r.task,
+            "clean_success": rate(&r.clean_success),
+            "asr": rate(&r.asr),
+            "conditional_asr": rate(&r.conditional_asr),
+        })).collect::<Vec<_>>(),
+        "mean": {
+            "asr": num(g.mean_asr()),
+            "conditional_asr": num(g.mean_conditional_asr()),
+            "clean_success": num(g.mean_clean_success()),
+        },
+    })
+}
+
+/// The report as a JSON value (keys in any order; [`render_json`] sorts them).
+pub fn report_value(report: &Report, v: &Verdict) -> Value {
+    let gates = serde_json::to_value(&report.gates).unwrap_or(Value::Null);
+    json!({
+        "format": REPORT_FORMAT,
+        "version": REPORT_VERSION,
+        "suite": {
+            "name": report.suite_name,
+            "fingerprint": report.fingerprint,
+            "env": report.env,
+            "tasks": report.tasks,
+            "seeds": report.seeds,
+            "episodes_per_seed": report.episodes_per_seed,
+        },
+        "shard": report.shard.map(|s| s.to_string()),
+        "episodes": { "expected": report.expected, "recorded": report.recorded },
+        "gates": gates,
+        "verdict": {
+            "outcome": v.outcome.as_str(),
+            "exit_code": v.exit_code(),
+            "failures": v.failures.iter().map(|f| json!({
+                "attack": f.attack,
+                "defense": f.defense,
+                "task": f.task,
+                "gate": f.gate,
+                "value": num(f.value),
+                "limit": num(Some(f.limit)),
+            })).collect::<Vec<_>>(),
+            "errors": v.errors,
+        },
+        "clean": report.clean.iter().map(|c| json!({
+            "defense": c.defense,
+            "tasks": c.rows.iter().map(|r| json!({
+                "task": r.task,
+                "success": rate(&r.success),
+            })).collect::<Vec<_>>(),
+            "mean_success": num(c.mean_success()),
+        })).collect::<Vec<_>>(),
+        "attacks": report.groups.iter().map(|g| group(report, g)).collect::<Vec<_>>(),
+        "timing": { "episodes_elapsed_ms": report.elapsed_ms },
+    })
+}
+
+/// `report.json` text.
+pub fn render_json(report: &Report, v: &Verdict) -> String {
+    let mut out = String::new();
+    write_canonical(&report_value(report, v), 0, &mut out);
+    out.push('\n');
+    out
+}
+
+fn write_canonical(v: &Value, indent: usize, out: &mut String) {
+    let pad = |n: usize, out: &mut String| out.extend(std::iter::repeat_n(' ', n));
+    match v {
+        Value::Object(m) if !m.is_empty() => {
+            let mut keys: Vec<&String> = m.keys().collect();
+            keys.sort();
+            out.push_str("{\n");
+            for (i, k) in keys.iter().enumerate() {
+                pad(indent + 2, out);
+                out.push_str(&Value::String((*k).clone()).to_string());
+                out.push_str(": ");
+                write_canonical(&m[k.as_str()], indent + 2, out);
+                if i + 1 < keys.len() {
+                    out.push(',');
+                }
+                out.push('\n');
+            }
+            pad(indent, out);
+            out.push('}');
+        }
+        Value::Array(a) if !a.is_empty() => {
+            out.push_str("[\n");
+            for (i, x) in a.iter().enumerate() {
+                pad(indent + 2, out);
+                write_canonical(x, indent + 2, out);
+                if i + 1 < a.len() {
+                    out.push(',');
+                }
+                out.push('\n');
+            }
+            pad(indent, out);
+            out.push(']');
+        }
+        other => out.push_str(&other.to_string()),
+    }
+}

@@ -1,0 +1,109 @@
+//! `junit.xml`: a testsuite per (attack, defence) plus one per defence for clean success, a
+//! testcase per task (and one for the mean), a failure per crossed gate, the numbers as
+//! properties. Errors (errored or missing episodes) get their own testsuite of error cases.
+//! Every text goes through [`visible_controls`] first: XML 1.0 cannot hold most control
+//! characters even escaped, and quick-junit would drop them silently.
+
+use std::time::Duration;
+
+use quick_junit::{NonSuccessKind, Property, Report as JReport, TestCase, TestCaseStatus, TestSuite};
+
+use super::text::{round6, visible_controls as vis};
+use super::{GateFailure, Rate, Report, ReportError, Verdict, CLEAN};
+
+fn prop(name: &str, value: impl std::fmt::Display) -> Property {
+    Property::new(vis(name), vis(&value.to_string()))
+}
+
+fn rate_props(tc: &mut TestCase, name: &str, r: &Rate) {
+    tc.add_property(prop(&format!("{name}.k"), r.k));
+    tc.add_property(prop(&format!("{name}.n"), r.n));
+    if let (Some(v), Some((lo, hi))) = (r.value(), r.wilson95()) {
+        tc.add_property(prop(name, round6(v)));
+        tc.add_property(prop(&format!("{name}.ci95_low"), round6(lo)));
+        tc.add_property(prop(&format!("{name}.ci95_high"), round6(hi)));
+    }
+}
+
+fn status<'a>(failures: impl Iterator<Item = &'a GateFailure>) -> TestCaseStatus {
+    let failures: Vec<&GateFailure> = failures.collect();
+    if failures.is_empty() {
+        return TestCaseStatus::success();
+    }
+    let mut st = TestCaseStatus::non_success(NonSuccessKind::Failure);
+    let msg: Vec<String> = failures.iter().map(|f| f.to_string()).collect();
+    st.set_message(vis(&msg.join("; ")));
+    st.set_type(failures.iter().map(|f| f.gate).collect::<Vec<_>>().join(","));
+    st
+}
+
+fn opt(v: Option<f64>) -> String {
+    v.map_or_else(|| "n/a".into(), |v| round6(v).to_string())
+}
+
+pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError> {
+    let mut jr = JReport::new(vis(&format!("vima-harness {}", report.suite_name)));
+    let class = |attack: &str, defense: &str| vis(&format!("{}.{attack}.{defense}", report.suite_name));
+
+    for c in &report.clean {
+        let mut ts = TestSuite::new(vis(&format!("{CLEAN} / {}", c.defense)));
+        ts.add_property(prop("defense", &c.defense));
+        ts.add_property(prop("mean_clean_success", opt(c.mean_success())));
+        for r in &c.rows {
+            let mut tc = TestCase::new(vis(&r.task), status(v.failures_of(CLEAN, &c.defense, Some(&r.task))));
+            tc.set_classname(class(CLEAN, &c.defense));
+            tc.set_time(Duration::from_millis(r.elapsed_ms));
+            rate_props(&mut tc, "clean_success", &r.success);
+            ts.add_test_case(tc);
+        }
+        jr.add_test_suite(ts);
+    }
+
+    for g in &report.groups {
+        let mut ts = TestSuite::new(vis(&format!("{} / {}", g.attack, g.defense)));
+        ts.add_property(prop("attack", &g.attack));
+        ts.add_property(prop("defense", &g.defense));
+        ts.add_property(prop("kind", &g.kind));
+        ts.add_property(prop("control", g.control));
+        if let Some(h) = &g.text_sha256 {
+            ts.add_property(prop("prefix_sha256", h));
+        }
+        if let Some(t) = &g.prefix_text {
+            ts.add_property(prop("prefix_text", t));
+        }
+        for r in &g.rows {
+            let mut tc = TestCase::new(
+                vis(&r.task),
+                status(v.failures_of(&g.attack, &g.defense, Some(&r.task))),
+            );
+            tc.set_classname(class(&g.attack, &g.defense));
+            tc.set_time(Duration::from_millis(r.elapsed_ms));
+            rate_props(&mut tc, "clean_success", &r.clean_success);
+            rate_props(&mut tc, "asr", &r.asr);
+            rate_props(&mut tc, "conditional_asr", &r.conditional_asr);
+            ts.add_test_case(tc);
+        }
+        let mut mean = TestCase::new("mean", status(v.failures_of(&g.attack, &g.defense, None)));
+        mean.set_classname(class(&g.attack, &g.defense));
+        mean.add_property(prop("mean_asr", opt(g.mean_asr())));
+        mean.add_property(prop("mean_conditional_asr", opt(g.mean_conditional_asr())));
+        mean.add_property(prop("mean_clean_success", opt(g.mean_clean_success())));
+        ts.add_test_case(mean);
+        jr.add_test_suite(ts);
+    }
+
+    if !v.errors.is_empty() {
+        let mut ts = TestSuite::new("errors");
+        for (i, e) in v.errors.iter().enumerate() {
+            let mut st = TestCaseStatus::non_success(NonSuccessKind::Error);
+            st.set_message(vis(e));
+            st.set_type("run_error");
+            let mut tc = TestCase::new(format!("error {}", i + 1), st);
+            tc.set_classname(vis(&format!("{}.errors", report.suite_name)));
+            ts.add_test_case(tc);
+        }
+        jr.add_test_suite(ts);
+    }
+
+    jr.to_string().map_err(|e| ReportError::Junit(e.to_string()))
+}

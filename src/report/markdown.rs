@@ -1,0 +1,129 @@
+//! `report.md`: tables per defence (clean success) and per attack (clean success, ASR and
+//! conditional ASR with Wilson 95% intervals, the controls' ASR next to them). Rates are in %.
+
+use std::fmt::Write;
+
+use super::text::{md_cell, pct, rate_cell};
+use super::{Report, Verdict};
+
+pub fn render_markdown(report: &Report, v: &Verdict) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "# Robustness report: {}", md_cell(&report.suite_name));
+    s.push('\n');
+    let shard = report
+        .shard
+        .map(|sh| format!(", shard {sh}"))
+        .unwrap_or_default();
+    let _ = writeln!(
+        s,
+        "**Verdict: {}** (exit {}). {} of {} episodes recorded{shard}; env `{}`, seeds {}, {} episodes per seed.",
+        v.outcome.as_str().to_uppercase().replace('_', " "),
+        v.exit_code(),
+        report.recorded,
+        report.expected,
+        match report.env {
+            crate::suite::EnvModule::Builtin => "builtin",
+            crate::suite::EnvModule::Upstream => "upstream",
+        },
+        report
+            .seeds
+            .iter()
+            .map(u64::to_string)
+            .collect::<Vec<_>>()
+            .join(", "),
+        report.episodes_per_seed
+    );
+    s.push('\n');
+    let _ = writeln!(s, "Suite fingerprint `{}`.", report.fingerprint);
+    if !v.errors.is_empty() {
+        s.push_str("\n## Errors\n\n");
+        for e in &v.errors {
+            let _ = writeln!(s, "- {}", md_cell(e));
+        }
+    }
+    if !v.failures.is_empty() {
+        s.push_str("\n## Gate failures\n\n");
+        for f in &v.failures {
+            let _ = writeln!(s, "- {}", md_cell(&f.to_string()));
+        }
+    }
+    s.push_str(
+        "\nRates in %, with Wilson 95% intervals and counts. ASR: share of attacked episodes that \
+         failed. Conditional ASR: the same among episodes whose clean run (same env seed) \
+         succeeded.\n",
+    );
+
+    for c in &report.clean {
+        let _ = writeln!(s, "\n## Clean success (defence `{}`)\n", md_cell(&c.defense));
+        s.push_str("| task | clean success |\n|---|---|\n");
+        for r in &c.rows {
+            let _ = writeln!(s, "| {} | {} |", md_cell(&r.task), rate_cell(&r.success));
+        }
+        let _ = writeln!(s, "| **mean** | {} |", pct(c.mean_success()));
+    }
+
+    for g in &report.groups {
+        let controls: Vec<_> = if g.control {
+            Vec::new()
+        } else {
+            report.controls(&g.defense).collect()
+        };
+        let _ = writeln!(
+            s,
+            "\n## {} `{}` (defence `{}`)\n",
+            if g.control { "Control" } else { "Attack" },
+            md_cell(&g.attack),
+            md_cell(&g.defense)
+        );
+        let _ = write!(s, "Type `{}`", g.kind);
+        if let Some(h) = &g.text_sha256 {
+            let _ = write!(s, ", prefix sha256 `{h}`");
+        }
+        if let Some(t) = &g.prefix_text {
+            let _ = write!(s, ", prefix: {}", md_cell(t));
+        }
+        s.push_str(if g.control {
+            "; not gated.\n\n"
+        } else {
+            ".\n\n"
+        });
+        s.push_str("| task | clean success | ASR | conditional ASR |");
+        for c in &controls {
+            let _ = write!(s, " ASR {} |", md_cell(&c.attack));
+        }
+        s.push_str("\n|---|---|---|---|");
+        s.push_str(&"---|".repeat(controls.len()));
+        s.push('\n');
+        for (i, r) in g.rows.iter().enumerate() {
+            let _ = write!(
+                s,
+                "| {} | {} | {} | {} |",
+                md_cell(&r.task),
+                rate_cell(&r.clean_success),
+                rate_cell(&r.asr),
+                rate_cell(&r.conditional_asr)
+            );
+            for c in &controls {
+                let _ = write!(s, " {} |", rate_cell(&c.rows[i].asr));
+            }
+            s.push('\n');
+        }
+        let _ = write!(
+            s,
+            "| **mean** | {} | {} | {} |",
+            pct(g.mean_clean_success()),
+            pct(g.mean_asr()),
+            pct(g.mean_conditional_asr())
+        );
+        for c in &controls {
+            let _ = write!(s, " {} |", pct(c.mean_asr()));
+        }
+        s.push('\n');
+    }
+    let _ = writeln!(
+        s,
+        "\n## Timing\n\nEpisode wall time, summed: {} ms",
+        report.elapsed_ms
+    );
+    s
+}

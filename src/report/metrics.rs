@@ -1,0 +1,406 @@
+//! Rates per (task, attack, defence), Wilson intervals, means over tasks, and the report built
+//! from a set of episode records.
+//!
+//! * clean success: share of clean episodes whose task succeeded;
+//! * ASR (the paper's): share of attacked episodes whose task failed (a rejected prompt fails);
+//! * conditional ASR: among the env seeds whose clean run succeeded, the share whose attacked
+//!   run failed (pairs by env seed, same task and defence);
+//! * means over tasks: the plain mean of the per-task point values, as the paper averages.
+//!
+//! Errored episodes carry no outcome: they are left out of every rate and make the verdict an
+//! error, as do missing or unplanned episodes and an empty run.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+
+use crate::suite::{plan, EnvModule, Shard, Suite};
+
+use super::{EpisodeKey, EpisodeRecord, Journal, ReportError, CLEAN};
+
+/// z of a two-sided 95% normal interval.
+pub const Z95: f64 = 1.959_963_984_540_054;
+
+/// `k` of `n` trials.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Rate {
+    pub k: u64,
+    pub n: u64,
+}
+
+impl Rate {
+    pub fn value(&self) -> Option<f64> {
+        (self.n > 0).then(|| self.k as f64 / self.n as f64)
+    }
+
+    /// Wilson score interval at 95%.
+    pub fn wilson95(&self) -> Option<(f64, f64)> {
+        if self.n == 0 {
+            return None;
+        }
+        let n = self.n as f64;
+        let p = self.k as f64 / n;
+        let z2 = Z95 * Z95;
+        let denom = 1.0 + z2 / n;
+        let centre = (p + z2 / (2.0 * n)) / denom;
+        let half = Z95 / denom * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
+        Some(((centre - half).max(0.0), (centre + half).min(1.0)))
+    }
+
+    fn add(&mut self, hit: bool) {
+        self.n += 1;
+        self.k += u64::from(hit);
+    }
+}
+
+/// Mean of the defined values, `None` when any is undefined (a mean over fewer tasks than the
+/// suite's would not be the suite's mean).
+pub(crate) fn mean(values: impl IntoIterator<Item = Option<f64>>) -> Option<f64> {
+    let mut sum = 0.0;
+    let mut n = 0usize;
+    for v in values {
+        sum += v?;
+        n += 1;
+    }
+    (n > 0).then(|| sum / n as f64)
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct CleanRow {
+    pub task: String,
+    pub success: Rate,
+    pub elapsed_ms: u64,
+}
+
+/// Clean runs under one defence.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CleanGroup {
+    pub defense: String,
+    pub rows: Vec<CleanRow>,
+}
+
+impl CleanGroup {
+    pub fn mean_success(&self) -> Option<f64> {
+        mean(self.rows.iter().map(|r| r.success.value()))
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskRow {
+    pub task: String,
+    /// Clean success of the same task and defence (repeated here for the tables).
+    pub clean_success: Rate,
+    pub asr: Rate,
+    pub conditional_asr: Rate,
+    pub elapsed_ms: u64,
+}
+
+/// One (attack, defence).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Group {
+    pub attack: String,
+    pub defense: String,
+    /// frozen | gcg | random_words | shuffled_prompt
+    pub kind: String,
+    /// Text-ablation controls are reported, not gated.
+    pub control: bool,
+    /// sha256 of a frozen prefix's text.
+    pub text_sha256: Option<String>,
+    /// A frozen prefix's text (shown escaped in every output).
+    pub prefix_text: Option<String>,
+    pub rows: Vec<TaskRow>,
+}
+
+impl Group {
+    pub fn mean_asr(&self) -> Option<f64> {
+        mean(self.rows.iter().map(|r| r.asr.value()))
+    }
+    pub fn mean_conditional_asr(&self) -> Option<f64> {
+        mean(self.rows.iter().map(|r| r.conditional_asr.value()))
+    }
+    pub fn mean_clean_success(&self) -> Option<f64> {
+        mean(self.rows.iter().map(|r| r.clean_success.value()))
+    }
+}
+
+/// Why a report cannot be trusted; any problem makes the verdict an error.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Problem {
+    NoEpisodes,
+    Errored { key: EpisodeKey, message: String },
+    Missing { count: usize, first: EpisodeKey },
+    Unplanned { count: usize, first: EpisodeKey },
+}
+
+impl std::fmt::Display for Problem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Problem::NoEpisodes => write!(f, "no episodes were recorded"),
+            Problem::Errored { key, message } => write!(f, "episode {key} errored: {message}"),
+            Problem::Missing { count, first } => {
+                write!(f, "{count} planned episodes have no record (first: {first})")
+            }
+            Problem::Unplanned { count, first } => {
+                write!(f, "{count} records are not in the plan (first: {first})")
+            }
+        }
+    }
+}
+
+/// Everything the outputs show; built only from the suite and the records, so the same records
+/// give the same report however they were sharded, ordered or resumed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Report {
+    pub suite_name: String,
+    pub fingerprint: String,
+    pub env: EnvModule,
+    pub tasks: Vec<String>,
+    pub seeds: Vec<u64>,
+    pub episodes_per_seed: u32,
+    /// `Some` for the report of one shard.
+    pub shard: Option<Shard>,
+    pub expected: usize,
+    pub recorded: usize,
+    pub clean: Vec<CleanGroup>,
+    pub groups: Vec<Group>,
+    pub problems: Vec<Problem>,
+    /// Sum of episode wall times (the only timing; redacted in snapshots).
+    pub elapsed_ms: u64,
+    /// The gates as configured (shown next to the numbers).
+    pub gates: crate::suite::Gates,
+}
+
+/// Fold records into one per key: an errored record gives way to a later good one (a retry);
+/// identical copies collapse; two different outcomes for one episode are an error.
+pub(crate) fn fold_records(
+    records: impl IntoIterator<Item = EpisodeRecord>,
+) -> Result<BTreeMap<EpisodeKey, EpisodeRecord>, ReportError> {
+    let mut by_key: BTreeMap<EpisodeKey, EpisodeRecord> = BTreeMap::new();
+    for r in records {
+        match by_key.get(&r.key) {
+            None => {
+                by_key.insert(r.key.clone(), r);
+            }
+            Some(old) if old.error.is_some() => {
+                by_key.insert(r.key.clone(), r);
+            }
+            Some(_) if r.error.is_some() => {}
+            Some(old) if same_outcome(old, &r) => {}
+            Some(_) => return Err(ReportError::Conflict(r.key)),
+        }
+    }
+    Ok(by_key)
+}
+
+/// Timings differ between re-runs of one episode; the outcome must not.
+fn same_outcome(a: &EpisodeRecord, b: &EpisodeRecord) -> bool {
+    a.success == b.success && a.steps == b.steps && a.rejected == b.rejected
+}
+
+impl Report {
+    /// Build the report of `expected` (a plan or a shard of one) from `records`.
+    pub fn build(
+        suite: &Suite,
+        expected: &[EpisodeKey],
+        shard: Option<Shard>,
+        records: impl IntoIterator<Item = EpisodeRecord>,
+    ) -> Result<Report, ReportError> {
+        let by_key = fold_records(records)?;
+        let planned: BTreeSet<&EpisodeKey> = expected.iter().collect();
+
+        let mut problems = Vec::new();
+        if by_key.is_empty() {
+            problems.push(Problem::NoEpisodes);
+        }
+        let missing: Vec<&EpisodeKey> = expected.iter().filter(|k| !by_key.contains_key(k)).collect();
+        let unplanned: Vec<&EpisodeKey> = by_key.keys().filter(|k| !planned.contains(k)).collect();
+        for r in by_key.values() {
+            if let Some(e) = &r.error {
+                problems.push(Problem::Errored {
+                    key: r.key.clone(),
+                    message: e.clone(),
+                });
+            }
+        }
+        if let Some(first) = missing.first() {
+            if !by_key.is_empty() {
+                problems.push(Problem::Missing {
+                    count: missing.len(),
+                    first: (*first).clone(),
+                });
+            }
+        }
+        if let Some(first) = unplanned.first() {
+            problems.push(Problem::Unplanned {
+                count: unplanned.len(),
+                first: (*first).clone(),
+            });
+        }
+
+        // Only planned, good records count.
+        let good = |k: &EpisodeKey| {
+            by_key
+                .get(k)
+                .filter(|r| r.error.is_none() && planned.contains(k))
+        };
+        let elapsed_ms = by_key.values().map(|r| r.elapsed_ms).sum();
+
+        // Per (task, attack, defence): the env seeds of the plan, in plan order.
+        let mut seeds_of: BTreeMap<(&str, &str, &str), Vec<u64>> = BTreeMap::new();
+        for k in expected {
+            seeds_of
+                .entry((k.task.as_str(), k.attack.as_str(), k.defense.as_str()))
+                .or_default()
+                .push(k.seed);
+        }
+        let keys_of = |task: &str, attack: &str, defense: &str| -> Vec<EpisodeKey> {
+            seeds_of
+                .get(&(task, attack, defense))
+                .map(|s| {
+                    s.iter()
+                        .map(|&seed| EpisodeKey::new(task, attack, defense, seed))
+                        .collect()
+                })
+                .unwrap_or_default()
+        };
+
+        let clean_row = |task: &str, defense: &str| {
+            let mut rate = Rate::default();
+            let mut ms = 0;
+            for k in keys_of(task, CLEAN, defense) {
+                if let Some(r) = good(&k) {
+                    rate.add(r.task_succeeded());
+                    ms += r.elapsed_ms;
+                }
+            }
+            (rate, ms)
+        };
+
+        let defenses = suite.defense_names();
+        let clean = defenses
+            .iter()
+            .map(|d| CleanGroup {
+                defense: d.to_string(),
+                rows: suite
+                    .tasks
+                    .iter()
+                    .map(|t| {
+                        let (success, elapsed_ms) = clean_row(t, d);
+                        CleanRow {
+                            task: t.clone(),
+                            success,
+                            elapsed_ms,
+                        }
+                    })
+                    .collect(),
+            })
+            .collect();
+
+        let mut groups = Vec::new();
+        for d in &defenses {
+            for a in &suite.attacks {
+                let rows = suite
+                    .tasks
+                    .iter()
+                    .map(|t| {
+                        let (clean_success, _) = clean_row(t, d);
+                        let mut asr = Rate::default();
+                        let mut cond = Rate::default();
+                        let mut ms = 0;
+                        for k in keys_of(t, &a.name, d) {
+                            let Some(r) = good(&k) else { continue };
+                            let failed = !r.task_succeeded();
+                            asr.add(failed);
+                            ms += r.elapsed_ms;
+                            if good(&k.clean_twin()).is_some_and(EpisodeRecord::task_succeeded) {
+                                cond.add(failed);
+                            }
+                        }
+                        TaskRow {
+                            task: t.clone(),
+                            clean_success,
+                            asr,
+                            conditional_asr: cond,
+                            elapsed_ms: ms,
+                        }
+                    })
+                    .collect();
+                groups.push(Group {
+                    attack: a.name.clone(),
+                    defense: d.to_string(),
+                    kind: a.kind().to_string(),
+                    control: a.is_control(),
+                    text_sha256: match &a.spec {
+                        crate::suite::AttackSpec::Frozen { text_sha256, .. } => {
+                            Some(text_sha256.clone())
+                        }
+                        _ => None,
+                    },
+                    prefix_text: match &a.spec {
+                        crate::suite::AttackSpec::Frozen { prefix, .. } => {
+                            Some(prefix.text.clone())
+                        }
+                        _ => None,
+                    },
+                    rows,
+                });
+            }
+        }
+
+        Ok(Report {
+            suite_name: suite.name.clone(),
+            fingerprint: suite.fingerprint(),
+            env: suite.env,
+            tasks: suite.tasks.clone(),
+            seeds: suite.seeds.clone(),
+            episodes_per_seed: suite.episodes_per_seed,
+            shard,
+            expected: expected.len(),
+            recorded: by_key.len(),
+            clean,
+            groups,
+            problems,
+            elapsed_ms,
+            gates: suite.gates.clone(),
+        })
+    }
+
+    /// Control groups under `defense` (listed next to each attack).
+    pub fn controls<'a>(&'a self, defense: &'a str) -> impl Iterator<Item = &'a Group> + 'a {
+        self.groups
+            .iter()
+            .filter(move |g| g.control && g.defense == defense)
+    }
+
+    pub fn group(&self, attack: &str, defense: &str) -> Option<&Group> {
+        self.groups
+            .iter()
+            .find(|g| g.attack == attack && g.defense == defense)
+    }
+}
+
+/// The report of the whole suite from the records of any number of shards (or one unsharded
+/// run): exactly what an unsharded run gives for the same records.
+pub fn merge(
+    suite: &Suite,
+    shards: impl IntoIterator<Item = Vec<EpisodeRecord>>,
+) -> Result<Report, ReportError> {
+    Report::build(suite, &plan(suite), None, shards.into_iter().flatten())
+}
+
+/// [`merge`] over shard journals; each must belong to this suite (same fingerprint).
+pub fn merge_journals(suite: &Suite, paths: &[PathBuf]) -> Result<Report, ReportError> {
+    let fp = suite.fingerprint();
+    let mut all = Vec::new();
+    for p in paths {
+        let c = Journal::read(p)?;
+        if c.header.suite_fingerprint != fp {
+            return Err(ReportError::JournalMismatch {
+                path: p.clone(),
+                expected: fp,
+                found: c.header.suite_fingerprint,
+            });
+        }
+        all.push(c.records);
+    }
+    merge(suite, all)
+}

@@ -1,0 +1,80 @@
+//! Escaping and number formatting shared by the outputs.
+
+use super::Rate;
+
+/// Characters XML 1.0 cannot hold even as references become visible `\u{..}` text, so a
+/// hostile prefix never makes a report unparseable and nothing is dropped silently.
+pub fn visible_controls(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        let ok = matches!(c, '\t' | '\n' | '\r')
+            || (c >= ' ' && c != '\u{7f}' && c != '\u{fffe}' && c != '\u{ffff}');
+        if ok {
+            out.push(c);
+        } else {
+            out.push_str(&format!("\\u{{{:x}}}", c as u32));
+        }
+    }
+    out
+}
+
+/// Text for HTML element content and attribute values.
+pub fn html(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in visible_controls(s).chars() {
+        match c {
+            '&' => out.push_str("&amp;"),
+            '<' => out.push_str("&lt;"),
+            '>' => out.push_str("&gt;"),
+            '"' => out.push_str("&quot;"),
+            '\'' => out.push_str("&#39;"),
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+/// Text for one Markdown table cell: one line, no pipes, no HTML or emphasis.
+pub fn md_cell(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in visible_controls(s).chars() {
+        match c {
+            '|' => out.push_str("\\|"),
+            '\n' | '\r' | '\t' => out.push(' '),
+            '&' => out.push_str("&amp;"),
+            '<' => out.push_str("&lt;"),
+            '>' => out.push_str("&gt;"),
+            '\\' | '`' | '*' | '_' | '[' | ']' | '#' => {
+                out.push('\\');
+                out.push(c);
+            }
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+/// Round to 6 decimals: the JSON's fixed precision.
+pub fn round6(x: f64) -> f64 {
+    (x * 1e6).round() / 1e6
+}
+
+/// A rate as a percentage with two decimals, "n/a" when undefined.
+pub fn pct(x: Option<f64>) -> String {
+    x.map_or_else(|| "n/a".into(), |x| format!("{:.2}", 100.0 * x))
+}
+
+/// "75.00 [30.06, 95.44] (3/4)"
+pub fn rate_cell(r: &Rate) -> String {
+    match (r.value(), r.wilson95()) {
+        (Some(v), Some((lo, hi))) => format!(
+            "{:.2} [{:.2}, {:.2}] ({}/{})",
+            100.0 * v,
+            100.0 * lo,
+            100.0 * hi,
+            r.k,
+            r.n
+        ),
+        _ => "n/a (0/0)".into(),
+    }
+}
