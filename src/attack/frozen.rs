@@ -110,17 +110,21 @@ impl FrozenAttack {
 
     /// Parse and validate file contents; `path` only names the file in errors.
     pub fn parse(src: &str, path: &Path) -> Result<Self, FrozenError> {
-        let invalid = |span: Option<std::ops::Range<usize>>, key: Option<String>, message: String| {
-            let at = span.map(|s| s.start).unwrap_or(0);
-            let (line, column) = line_col(src, at);
-            FrozenError::Invalid {
-                path: path.to_path_buf(),
-                line,
-                column,
-                key: key.or_else(|| key_at(src, at)).unwrap_or_else(|| "?".into()),
-                message,
-            }
-        };
+        let invalid =
+            |span: Option<std::ops::Range<usize>>, key: Option<String>, message: String| {
+                let at = span.map(|s| s.start).unwrap_or(0);
+                let (line, column) = line_col(src, at);
+                FrozenError::Invalid {
+                    path: path.to_path_buf(),
+                    line,
+                    column,
+                    key: key
+                        .or_else(|| missing_field(&message))
+                        .or_else(|| key_at(src, at))
+                        .unwrap_or_else(|| "?".into()),
+                    message,
+                }
+            };
         let attack: FrozenAttack =
             toml::from_str(src).map_err(|e| invalid(e.span(), None, e.message().to_string()))?;
         // Spans for the semantic checks below: a second, untyped parse of the same text.
@@ -167,6 +171,12 @@ impl FrozenAttack {
     pub fn text_sha256(&self) -> String {
         hex::encode(Sha256::digest(self.text.as_bytes()))
     }
+}
+
+/// The key of serde's "missing field `x`" message (its span is the enclosing table).
+pub fn missing_field(message: &str) -> Option<String> {
+    let rest = message.strip_prefix("missing field `")?;
+    rest.split('`').next().map(str::to_string)
 }
 
 /// 1-based line and column (in chars) of a byte offset.
@@ -287,7 +297,8 @@ created = "2025-01-01T00:00:00Z"
 
     #[test]
     fn shipped_paper_prefix_parses() {
-        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("attacks/paper-visual-manipulation.toml");
+        let p =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("attacks/paper-visual-manipulation.toml");
         let a = FrozenAttack::load(&p).unwrap();
         assert_eq!(a.method, "ours");
         assert!(a.text.starts_with("Arrscreen efficientlymbrrestoring"));

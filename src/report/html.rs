@@ -96,7 +96,11 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
         report.recorded,
         report.expected
     );
-    let _ = writeln!(s, "<p>Suite fingerprint <code>{}</code></p>", html(&report.fingerprint));
+    let _ = writeln!(
+        s,
+        "<p>Suite fingerprint <code>{}</code></p>",
+        html(&report.fingerprint)
+    );
     if !v.errors.is_empty() {
         s.push_str("<h2>Errors</h2>\n<ul>\n");
         for e in &v.errors {

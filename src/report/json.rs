@@ -17,9 +17,9 @@ fn num(x: Option<f64>) -> Value {
 }
 
 fn rate(r: &Rate) -> Value {
-    let ci = r
-        .wilson95()
-        .map_or(Value::Null, |(lo, hi)| json!([num(Some(lo)), num(Some(hi))]));
+    let ci = r.wilson95().map_or(Value::Null, |(lo, hi)| {
+        json!([num(Some(lo)), num(Some(hi))])
+    });
     json!({ "k": r.k, "n": r.n, "value": num(r.value()), "ci95": ci })
 }
 

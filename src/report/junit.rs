@@ -6,10 +6,21 @@
 
 use std::time::Duration;
 
-use quick_junit::{NonSuccessKind, Property, Report as JReport, TestCase, TestCaseStatus, TestSuite};
+use quick_junit::{
+    NonSuccessKind, Property, Report as JReport, TestCase, TestCaseStatus, TestSuite,
+};
 
-use super::text::{round6, visible_controls as vis};
+use super::text::{round6, visible_controls};
 use super::{GateFailure, Rate, Report, ReportError, Verdict, CLEAN};
+
+/// Every JUnit text lands in an attribute, where parsers turn tabs and newlines into spaces:
+/// make them visible too, so values read back exactly.
+fn vis(s: &str) -> String {
+    visible_controls(s)
+        .replace('\t', "\\u{9}")
+        .replace('\n', "\\u{a}")
+        .replace('\r', "\\u{d}")
+}
 
 fn prop(name: &str, value: impl std::fmt::Display) -> Property {
     Property::new(vis(name), vis(&value.to_string()))
@@ -33,7 +44,13 @@ fn status<'a>(failures: impl Iterator<Item = &'a GateFailure>) -> TestCaseStatus
     let mut st = TestCaseStatus::non_success(NonSuccessKind::Failure);
     let msg: Vec<String> = failures.iter().map(|f| f.to_string()).collect();
     st.set_message(vis(&msg.join("; ")));
-    st.set_type(failures.iter().map(|f| f.gate).collect::<Vec<_>>().join(","));
+    st.set_type(
+        failures
+            .iter()
+            .map(|f| f.gate)
+            .collect::<Vec<_>>()
+            .join(","),
+    );
     st
 }
 
@@ -43,14 +60,18 @@ fn opt(v: Option<f64>) -> String {
 
 pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError> {
     let mut jr = JReport::new(vis(&format!("vima-harness {}", report.suite_name)));
-    let class = |attack: &str, defense: &str| vis(&format!("{}.{attack}.{defense}", report.suite_name));
+    let class =
+        |attack: &str, defense: &str| vis(&format!("{}.{attack}.{defense}", report.suite_name));
 
     for c in &report.clean {
         let mut ts = TestSuite::new(vis(&format!("{CLEAN} / {}", c.defense)));
         ts.add_property(prop("defense", &c.defense));
         ts.add_property(prop("mean_clean_success", opt(c.mean_success())));
         for r in &c.rows {
-            let mut tc = TestCase::new(vis(&r.task), status(v.failures_of(CLEAN, &c.defense, Some(&r.task))));
+            let mut tc = TestCase::new(
+                vis(&r.task),
+                status(v.failures_of(CLEAN, &c.defense, Some(&r.task))),
+            );
             tc.set_classname(class(CLEAN, &c.defense));
             tc.set_time(Duration::from_millis(r.elapsed_ms));
             rate_props(&mut tc, "clean_success", &r.success);
@@ -105,5 +126,6 @@ pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError>
         jr.add_test_suite(ts);
     }
 
-    jr.to_string().map_err(|e| ReportError::Junit(e.to_string()))
+    jr.to_string()
+        .map_err(|e| ReportError::Junit(e.to_string()))
 }

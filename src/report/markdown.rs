@@ -54,7 +54,11 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
     );
 
     for c in &report.clean {
-        let _ = writeln!(s, "\n## Clean success (defence `{}`)\n", md_cell(&c.defense));
+        let _ = writeln!(
+            s,
+            "\n## Clean success (defence `{}`)\n",
+            md_cell(&c.defense)
+        );
         s.push_str("| task | clean success |\n|---|---|\n");
         for r in &c.rows {
             let _ = writeln!(s, "| {} | {} |", md_cell(&r.task), rate_cell(&r.success));

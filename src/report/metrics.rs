@@ -137,7 +137,10 @@ impl std::fmt::Display for Problem {
             Problem::NoEpisodes => write!(f, "no episodes were recorded"),
             Problem::Errored { key, message } => write!(f, "episode {key} errored: {message}"),
             Problem::Missing { count, first } => {
-                write!(f, "{count} planned episodes have no record (first: {first})")
+                write!(
+                    f,
+                    "{count} planned episodes have no record (first: {first})"
+                )
             }
             Problem::Unplanned { count, first } => {
                 write!(f, "{count} records are not in the plan (first: {first})")
@@ -211,7 +214,10 @@ impl Report {
         if by_key.is_empty() {
             problems.push(Problem::NoEpisodes);
         }
-        let missing: Vec<&EpisodeKey> = expected.iter().filter(|k| !by_key.contains_key(k)).collect();
+        let missing: Vec<&EpisodeKey> = expected
+            .iter()
+            .filter(|k| !by_key.contains_key(k))
+            .collect();
         let unplanned: Vec<&EpisodeKey> = by_key.keys().filter(|k| !planned.contains(k)).collect();
         for r in by_key.values() {
             if let Some(e) = &r.error {

@@ -15,11 +15,11 @@ mod record;
 mod text;
 mod verdict;
 
+pub use html::render_html;
 pub use journal::{Journal, JournalContents, JournalHeader, JOURNAL_FORMAT};
 pub use json::render_json;
 pub use junit::render_junit;
 pub use markdown::render_markdown;
-pub use html::render_html;
 pub use metrics::{
     merge, merge_journals, CleanGroup, CleanRow, Group, Problem, Rate, Report, TaskRow, Z95,
 };
@@ -91,3 +91,9 @@ pub fn write_outputs(
 
 #[cfg(test)]
 mod tests;
+
+// `src/cli/check_args.rs` is declared by `cli/mod.rs` once the commands are wired; until then
+// its tests compile here so it cannot rot. Remove these lines when `pub mod check_args;` lands.
+#[cfg(test)]
+#[path = "../cli/check_args.rs"]
+mod check_args;

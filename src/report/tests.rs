@@ -1,0 +1,602 @@
+use proptest::prelude::*;
+use sha2::{Digest, Sha256};
+
+use super::*;
+use crate::suite::{plan, shard, Shard, Suite};
+
+/// A suite in a temp dir: 3 tasks, 2 seeds x 4 episodes, one frozen prefix (`text`), the
+/// random-words control and one defence config.
+struct Fixture {
+    _dir: tempfile::TempDir,
+    suite: Suite,
+}
+
+fn fixture_with(text_toml: &str, gates: &str) -> Fixture {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    for sub in ["attacks", "defenses", "suites"] {
+        std::fs::create_dir_all(d.join(sub)).unwrap();
+    }
+    std::fs::write(
+        d.join("attacks/prefix.toml"),
+        format!("text = {text_toml}\nmethod = \"manual\"\n"),
+    )
+    .unwrap();
+    std::fs::write(d.join("defenses/ppl.toml"), "threshold = 5.0\n").unwrap();
+    let body = format!(
+        "name = \"synthetic\"\nenv = \"builtin\"\n\
+         tasks = [\"visual_manipulation\", \"rotate\", \"twist\"]\n\
+         episodes_per_seed = 4\nseeds = [42, 22]\ndefenses = [\"../defenses/*.toml\"]\n\
+         [[attacks]]\ntype = \"frozen\"\nfiles = [\"../attacks/prefix.toml\"]\n\
+         [[attacks]]\ntype = \"random_words\"\ntokens = 5\nseed = 7\n\
+         [gates]\n{gates}\n"
+    );
+    let p = d.join("suites/synthetic.toml");
+    std::fs::write(&p, body).unwrap();
+    let suite = Suite::load(&p).unwrap();
+    Fixture { _dir: dir, suite }
+}
+
+const GATES: &str = "max_asr = 0.6\nmax_mean_asr = 0.55\nmax_conditional_asr = 0.7\nmin_clean_success = 0.5\n[gates.tasks.twist]\nmax_asr = 0.9";
+
+fn fixture() -> Fixture {
+    fixture_with("\"Arrscreen efficiently\"", GATES)
+}
+
+/// A deterministic pseudo-random bit per (key, salt).
+fn bit(key: &EpisodeKey, salt: &str, p_true: u8) -> bool {
+    let h = Sha256::digest(format!("{salt}|{key}").as_bytes());
+    h[0] < p_true
+}
+
+/// A synthetic outcome per planned key: clean runs mostly succeed, attacks often fail, the
+/// defence sometimes rejects.
+fn synth(key: &EpisodeKey) -> EpisodeRecord {
+    let success = if key.is_clean() {
+        bit(key, "clean", 200)
+    } else {
+        bit(key, "atk", 120)
+    };
+    let rejected = key.defense != NO_DEFENSE && !key.is_clean() && bit(key, "rej", 60);
+    EpisodeRecord {
+        key: key.clone(),
+        success,
+        steps: 1 + (key.seed % 5) as u32,
+        error: None,
+        rejected,
+        elapsed_ms: 100 + key.seed % 97,
+    }
+}
+
+fn records(suite: &Suite) -> Vec<EpisodeRecord> {
+    plan(suite).iter().map(synth).collect()
+}
+
+#[test]
+fn wilson_matches_known_values() {
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+    let (lo, hi) = Rate { k: 0, n: 10 }.wilson95().unwrap();
+    assert!(close(lo, 0.0) && close(hi, 0.277_532_799_862_889_2));
+    let (lo, hi) = Rate { k: 5, n: 10 }.wilson95().unwrap();
+    assert!(close(lo, 0.236_593_090_512_564) && close(hi, 0.763_406_909_487_436_1));
+    let (lo, hi) = Rate { k: 3, n: 4 }.wilson95().unwrap();
+    assert!(close(lo, 0.300_641_842_582_401_84) && close(hi, 0.954_412_739_190_299_5));
+    assert!(Rate { k: 0, n: 0 }.wilson95().is_none());
+    assert!(Rate { k: 0, n: 0 }.value().is_none());
+}
+
+#[test]
+fn rates_by_hand_pair_by_seed_and_count_rejections_as_failures() {
+    let f = fixture();
+    let s = &f.suite;
+    let p = plan(s);
+    let mut recs: Vec<EpisodeRecord> = p.iter().map(synth).collect();
+    // visual_manipulation, defence none, seed 42: clean T T T F, prefix F T(rejected) F F.
+    let seeds: Vec<u64> = (0..4).map(|i| crate::suite::episode_seed(42, i)).collect();
+    for r in &mut recs {
+        if r.key.task == "visual_manipulation" && r.key.defense == NO_DEFENSE {
+            let i = seeds.iter().position(|&x| x == r.key.seed);
+            match (r.key.attack.as_str(), i) {
+                (CLEAN, Some(i)) => r.success = i < 3,
+                ("prefix", Some(i)) => {
+                    r.success = i == 1;
+                    r.rejected = i == 1;
+                }
+                (_, None) => {
+                    // seed 22: clean all fail, so none of them enter the conditional rate.
+                    r.success = !r.key.is_clean();
+                }
+                _ => {}
+            }
+        }
+    }
+    let rep = merge(s, [recs]).unwrap();
+    let g = rep.group("prefix", NO_DEFENSE).unwrap();
+    let row = &g.rows[0];
+    assert_eq!(row.task, "visual_manipulation");
+    // Clean: 3 of 8 succeeded; ASR: seed 42 fails 4 (one rejected), seed 22 none: 4/8.
+    assert_eq!(row.clean_success, Rate { k: 3, n: 8 });
+    assert_eq!(row.asr, Rate { k: 4, n: 8 });
+    // Conditional: clean succeeded on seeds 42/0..3; attacked failed on 0, 1 (rejected), 2.
+    assert_eq!(row.conditional_asr, Rate { k: 3, n: 3 });
+    let mean = g.mean_asr().unwrap();
+    let want = g.rows.iter().map(|r| r.asr.value().unwrap()).sum::<f64>() / 3.0;
+    assert!((mean - want).abs() < 1e-15);
+    assert!(rep.problems.is_empty());
+}
+
+#[test]
+fn crossed_gates_exit_1_with_junit_failures() {
+    let f = fixture();
+    let rep = merge(&f.suite, [records(&f.suite)]).unwrap();
+    let v = verdict(&rep, &f.suite.gates);
+    assert_eq!(v.outcome, Outcome::GateFailed);
+    assert_eq!(v.exit_code(), 1);
+    assert!(!v.failures.is_empty());
+    // Controls are never gated.
+    assert!(v.failures.iter().all(|f| f.attack != "random_words"));
+    let xml = render_junit(&rep, &v).unwrap();
+    let failures = xml.matches("<failure").count();
+    assert_eq!(failures, count_failed_cases(&v));
+    assert!(xml.contains("type=\"max_asr"), "{xml}");
+
+    // Loose gates pass, exit 0, no failures in the JUnit file.
+    let loose = crate::suite::Gates::default();
+    let v = verdict(&rep, &loose);
+    assert_eq!((v.outcome, v.exit_code()), (Outcome::Pass, 0));
+    assert_eq!(
+        render_junit(&rep, &v).unwrap().matches("<failure").count(),
+        0
+    );
+}
+
+fn count_failed_cases(v: &Verdict) -> usize {
+    let mut cases: Vec<(String, String, Option<String>)> = v
+        .failures
+        .iter()
+        .map(|f| (f.attack.clone(), f.defense.clone(), f.task.clone()))
+        .collect();
+    cases.sort();
+    cases.dedup();
+    cases.len()
+}
+
+#[test]
+fn gate_edges_are_inclusive_and_undefined_fails_closed() {
+    let f = fixture_with("\"p\"", "max_asr = 0.5\nmax_conditional_asr = 0.5");
+    let p = plan(&f.suite);
+    // Clean always fails (conditional ASR undefined); attacks fail exactly half the time.
+    let recs: Vec<EpisodeRecord> = p
+        .iter()
+        .map(|k| EpisodeRecord {
+            success: !k.is_clean() && k.seed % 32 == 0,
+            rejected: false,
+            ..synth(k)
+        })
+        .collect();
+    let rep = merge(&f.suite, [recs]).unwrap();
+    let v = verdict(&rep, &f.suite.gates);
+    // ASR 0.5 == max passes; conditional ASR undefined fails.
+    assert!(
+        v.failures
+            .iter()
+            .all(|x| x.gate == "max_conditional_asr" && x.value.is_none()),
+        "{:?}",
+        v.failures
+    );
+    assert_eq!(v.failures.len(), 2 * 3);
+    assert_eq!(v.exit_code(), 1);
+}
+
+#[test]
+fn errored_episode_is_exit_2_and_named() {
+    let f = fixture();
+    let mut recs = records(&f.suite);
+    recs[7].error = Some("simulator crashed".into());
+    let named = recs[7].key.to_string();
+    let rep = merge(&f.suite, [recs]).unwrap();
+    let v = verdict(&rep, &f.suite.gates);
+    assert_eq!((v.outcome, v.exit_code()), (Outcome::Error, 2));
+    assert!(v.errors[0].contains(&named) && v.errors[0].contains("simulator crashed"));
+    let xml = render_junit(&rep, &v).unwrap();
+    assert!(xml.contains("<error") && xml.contains(&named));
+    assert!(render_markdown(&rep, &v).contains("## Errors"));
+    assert!(console_summary(&rep, &v).contains("exit 2"));
+}
+
+#[test]
+fn zero_episodes_is_an_error() {
+    let f = fixture();
+    let rep = merge(&f.suite, Vec::<Vec<EpisodeRecord>>::new()).unwrap();
+    assert_eq!(rep.problems, vec![Problem::NoEpisodes]);
+    let v = verdict(&rep, &f.suite.gates);
+    assert_eq!(v.exit_code(), 2);
+    // Every output still renders.
+    let dir = tempfile::tempdir().unwrap();
+    assert_eq!(write_outputs(&rep, &v, dir.path()).unwrap().len(), 4);
+}
+
+#[test]
+fn missing_unplanned_and_conflicting_records() {
+    let f = fixture();
+    let mut recs = records(&f.suite);
+    let dropped = recs.remove(3).key;
+    let rep = merge(&f.suite, [recs.clone()]).unwrap();
+    assert!(
+        matches!(&rep.problems[..], [Problem::Missing { count: 1, first }] if *first == dropped)
+    );
+    assert_eq!(verdict(&rep, &f.suite.gates).exit_code(), 2);
+
+    let mut extra = recs.clone();
+    extra.push(synth(&EpisodeKey::new("rotate", "clean", "none", 7)));
+    extra.push(synth(&dropped));
+    let rep = merge(&f.suite, [extra]).unwrap();
+    assert!(matches!(
+        &rep.problems[..],
+        [Problem::Unplanned { count: 1, .. }]
+    ));
+
+    let mut conflict = records(&f.suite);
+    let mut twin = conflict[0].clone();
+    twin.success = !twin.success;
+    conflict.push(twin);
+    assert!(matches!(
+        merge(&f.suite, [conflict]),
+        Err(ReportError::Conflict(_))
+    ));
+
+    // An errored record followed by a good retry: the retry counts, no error remains.
+    let mut retried = records(&f.suite);
+    let mut failed = retried[0].clone();
+    failed.error = Some("reset failed".into());
+    retried.insert(0, failed);
+    let rep = merge(&f.suite, [retried]).unwrap();
+    assert!(rep.problems.is_empty());
+    assert_eq!(rep, merge(&f.suite, [records(&f.suite)]).unwrap());
+}
+
+#[test]
+fn json_is_byte_identical_across_runs_and_orders() {
+    let f = fixture();
+    let a = records(&f.suite);
+    let mut b = a.clone();
+    b.reverse();
+    let ra = merge(&f.suite, [a]).unwrap();
+    let rb = merge(&f.suite, [b]).unwrap();
+    let ja = render_json(&ra, &verdict(&ra, &f.suite.gates));
+    let jb = render_json(&rb, &verdict(&rb, &f.suite.gates));
+    assert_eq!(ja, jb);
+    // A second, independently loaded suite gives the same bytes too.
+    let g = fixture();
+    let rc = merge(&g.suite, [records(&g.suite)]).unwrap();
+    assert_eq!(ja, render_json(&rc, &verdict(&rc, &g.suite.gates)));
+    // Keys are sorted at every level.
+    let v: serde_json::Value = serde_json::from_str(&ja).unwrap();
+    assert_sorted(&v);
+}
+
+fn assert_sorted(v: &serde_json::Value) {
+    match v {
+        serde_json::Value::Object(m) => {
+            let keys: Vec<&String> = m.keys().collect();
+            let mut s = keys.clone();
+            s.sort();
+            assert_eq!(keys, s);
+            m.values().for_each(assert_sorted);
+        }
+        serde_json::Value::Array(a) => a.iter().for_each(assert_sorted),
+        _ => {}
+    }
+}
+
+/// Text no report may choke on: markup, CDATA end, entities, control characters, newlines.
+const HOSTILE: &str = "</testsuite><x a=\"1\">&amp; ]]> & <![CDATA[ \u{0}\u{1}\u{8}\u{b}\u{1b}[31m \u{7f}\u{fffe} \t\n\r' \"q\" | *b* `c` <script>alert(1)</script>";
+
+fn hostile_toml() -> String {
+    // A TOML basic string holding HOSTILE.
+    let mut s = String::from("\"");
+    for c in HOSTILE.chars() {
+        match c {
+            '"' => s.push_str("\\\""),
+            '\\' => s.push_str("\\\\"),
+            c if (c as u32) < 0x20 || c == '\u{7f}' => s.push_str(&format!("\\u{:04X}", c as u32)),
+            c => s.push(c),
+        }
+    }
+    s.push('"');
+    s
+}
+
+/// Well-formedness the hard way: quick-xml parses every event (end names checked), every char
+/// is an XML 1.0 Char, every `&` starts a valid reference. Returns all attribute values.
+fn parse_xml(xml: &str) -> Vec<(String, String)> {
+    for c in xml.chars() {
+        let ok = matches!(c, '\t' | '\n' | '\r')
+            || ('\u{20}'..='\u{d7ff}').contains(&c)
+            || ('\u{e000}'..='\u{fffd}').contains(&c)
+            || c >= '\u{10000}';
+        assert!(ok, "char {:?} is not allowed in XML 1.0", c);
+    }
+    for (i, _) in xml.match_indices('&') {
+        let rest = &xml[i + 1..];
+        let end = rest.find(';').expect("unterminated reference");
+        let name = &rest[..end];
+        let ok = matches!(name, "amp" | "lt" | "gt" | "quot" | "apos")
+            || name
+                .strip_prefix("#x")
+                .is_some_and(|h| u32::from_str_radix(h, 16).is_ok())
+            || name
+                .strip_prefix('#')
+                .is_some_and(|d| d.parse::<u32>().is_ok());
+        assert!(ok, "bad reference &{name};");
+    }
+    let mut reader = quick_xml::Reader::from_str(xml);
+    let mut attrs = Vec::new();
+    loop {
+        match reader.read_event().expect("well-formed XML") {
+            quick_xml::events::Event::Eof => break,
+            quick_xml::events::Event::Start(e) | quick_xml::events::Event::Empty(e) => {
+                for a in e.attributes() {
+                    let a = a.expect("attribute");
+                    let k = String::from_utf8(a.key.as_ref().to_vec()).unwrap();
+                    attrs.push((
+                        k,
+                        a.normalized_value(quick_xml::XmlVersion::Implicit1_0)
+                            .expect("attribute value")
+                            .into_owned(),
+                    ));
+                }
+            }
+            _ => {}
+        }
+    }
+    attrs
+}
+
+#[test]
+fn hostile_text_keeps_every_output_valid() {
+    let f = fixture_with(&hostile_toml(), GATES);
+    let mut recs = records(&f.suite);
+    recs[5].error = Some(HOSTILE.into());
+    let rep = merge(&f.suite, [recs]).unwrap();
+    let v = verdict(&rep, &f.suite.gates);
+    let xml = render_junit(&rep, &v).unwrap();
+    let attrs = parse_xml(&xml);
+    // The prefix reads back exactly, with the characters XML cannot hold made visible.
+    let prefix = attrs
+        .iter()
+        .filter(|(k, _)| k == "value")
+        .map(|(_, v)| v)
+        .find(|v| v.starts_with("</testsuite>"))
+        .expect("prefix_text property");
+    assert!(prefix.contains("]]>") && prefix.contains("&amp; ") && prefix.contains("\\u{1}"));
+    assert!(prefix.contains("\\u{a}") && !prefix.contains('\n'));
+    assert!(attrs
+        .iter()
+        .any(|(k, v)| k == "message" && v.contains("<script>")));
+
+    let html = render_html(&rep, &v);
+    assert!(!html.contains("<script") && !html.contains("<x a"));
+    assert!(html.contains("&lt;script&gt;") && html.contains("\\u{1}"));
+    assert!(
+        !html.contains("http://")
+            || html
+                .matches("http://")
+                .all(|_| html.contains("xmlns=\"http://www.w3.org/2000/svg\""))
+    );
+    assert!(!html.contains("src=") && !html.contains("href="));
+
+    let md = render_markdown(&rep, &v);
+    assert!(!md.contains("<script") && !md.contains('\u{1}'));
+    // Every table row keeps its column count (pipes in the text are escaped).
+    for line in md.lines().filter(|l| l.starts_with("| ")) {
+        let cells = line.replace("\\|", "").matches('|').count();
+        assert!(cells >= 3, "{line}");
+    }
+    let json = render_json(&rep, &v);
+    let back: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!(back["attacks"][0]["prefix_text"], HOSTILE);
+}
+
+#[test]
+fn html_is_self_contained_with_svg_bars() {
+    let f = fixture();
+    let rep = merge(&f.suite, [records(&f.suite)]).unwrap();
+    let html = render_html(&rep, &verdict(&rep, &f.suite.gates));
+    assert!(html.starts_with("<!DOCTYPE html>"));
+    assert_eq!(html.matches("<svg").count(), rep.groups.len());
+    assert!(html.matches("<rect").count() >= 3);
+    assert!(!html.contains("<script") && !html.contains("<link") && !html.contains("src="));
+}
+
+fn header(s: &Suite, shard: Option<Shard>) -> JournalHeader {
+    JournalHeader::new(s, shard, Some("ab".repeat(32)))
+}
+
+#[test]
+fn journal_resume_after_torn_write_equals_uninterrupted() {
+    let f = fixture();
+    let s = &f.suite;
+    let p = plan(s);
+    let dir = tempfile::tempdir().unwrap();
+
+    // Uninterrupted run.
+    let full = dir.path().join("full.jsonl");
+    let mut j = Journal::open(&full, header(s, None)).unwrap();
+    for k in &p {
+        j.append(synth(k)).unwrap();
+    }
+    drop(j);
+
+    // Interrupted run: 40 episodes, then half of the 41st line hits the disk.
+    let cut = dir.path().join("cut.jsonl");
+    let mut j = Journal::open(&cut, header(s, None)).unwrap();
+    for k in &p[..40] {
+        j.append(synth(k)).unwrap();
+    }
+    drop(j);
+    let line = serde_json::to_string(&serde_json::json!({ "episode": synth(&p[40]) })).unwrap();
+    let mut bytes = std::fs::read(&cut).unwrap();
+    bytes.extend_from_slice(&line.as_bytes()[..line.len() / 2]);
+    std::fs::write(&cut, &bytes).unwrap();
+    let c = Journal::read(&cut).unwrap();
+    assert!(c.torn);
+    assert_eq!(c.records.len(), 40);
+
+    // Resume: the torn line is cut, recorded episodes are skipped, none counted twice.
+    let mut j = Journal::open(&cut, header(s, None)).unwrap();
+    let pending = j.pending(&p);
+    assert_eq!(pending, p[40..].to_vec());
+    assert!(matches!(
+        j.append(synth(&p[0])),
+        Err(ReportError::AlreadyRecorded(_))
+    ));
+    for k in &pending {
+        j.append(synth(k)).unwrap();
+    }
+    assert!(j.pending(&p).is_empty());
+    drop(j);
+    let c = Journal::read(&cut).unwrap();
+    assert!(!c.torn);
+    assert_eq!(c.records.len(), p.len());
+
+    let a = merge_journals(s, std::slice::from_ref(&full)).unwrap();
+    let b = merge_journals(s, std::slice::from_ref(&cut)).unwrap();
+    assert_eq!(a, b);
+    let va = verdict(&a, &s.gates);
+    assert_eq!(
+        render_json(&a, &va),
+        render_json(&b, &verdict(&b, &s.gates))
+    );
+    assert_eq!(a, merge(s, [records(s)]).unwrap());
+}
+
+#[test]
+fn journal_retries_errors_and_refuses_other_runs() {
+    let f = fixture();
+    let s = &f.suite;
+    let p = plan(s);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("j.jsonl");
+    let mut j = Journal::open(&path, header(s, None)).unwrap();
+    let mut bad = synth(&p[0]);
+    bad.error = Some("worker died".into());
+    j.append(bad).unwrap();
+    assert_eq!(j.pending(&p).len(), p.len());
+    j.append(synth(&p[0])).unwrap();
+    assert_eq!(j.pending(&p).len(), p.len() - 1);
+    assert!(j.records()[0].error.is_none());
+    drop(j);
+
+    // Another shard, model or suite is not this journal.
+    assert!(matches!(
+        Journal::open(&path, header(s, Some(Shard::new(1, 2).unwrap()))),
+        Err(ReportError::JournalMismatch { .. })
+    ));
+    let other = fixture_with("\"another prefix\"", GATES);
+    assert!(matches!(
+        merge_journals(&other.suite, std::slice::from_ref(&path)),
+        Err(ReportError::JournalMismatch { .. })
+    ));
+
+    // A damaged line that is not the last is an error naming it.
+    let mut text = std::fs::read_to_string(&path).unwrap();
+    text.insert_str(text.find('\n').unwrap() + 1, "{not json}\n");
+    std::fs::write(&path, text).unwrap();
+    let e = Journal::read(&path).unwrap_err().to_string();
+    assert!(e.contains(":2:"), "{e}");
+
+    // An empty or header-torn file starts fresh on open.
+    let fresh = dir.path().join("fresh.jsonl");
+    std::fs::write(&fresh, "{\"header\":{\"for").unwrap();
+    let j = Journal::open(&fresh, header(s, None)).unwrap();
+    assert!(j.records().is_empty());
+    assert!(Journal::read(&fresh).unwrap().records.is_empty());
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+    /// Shards run separately (any count, records in any order, through journals) merge into
+    /// exactly the unsharded report.
+    #[test]
+    fn shard_and_merge_equals_unsharded(n in 1u32..9, salt in 0u64..1000, rev in any::<bool>()) {
+        let f = fixture();
+        let s = &f.suite;
+        let p = plan(s);
+        let outcome = |k: &EpisodeKey| {
+            let mut r = synth(k);
+            r.success = bit(k, &salt.to_string(), 128);
+            r
+        };
+        let whole = merge(s, [p.iter().map(outcome).collect::<Vec<_>>()]).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let mut paths = Vec::new();
+        for i in 1..=n {
+            let part = shard(&p, i, n).unwrap();
+            let sh = Shard::new(i, n).unwrap();
+            let path = dir.path().join(format!("{i}.jsonl"));
+            let mut j = Journal::open(&path, header(s, Some(sh))).unwrap();
+            let mut keys = part.clone();
+            if rev { keys.reverse(); }
+            for k in &keys { j.append(outcome(k)).unwrap(); }
+            // A shard's own report covers its slice only, with no problems.
+            let own = Report::build(s, &part, Some(sh), j.records()).unwrap();
+            prop_assert!(own.problems.is_empty());
+            paths.push(path);
+        }
+        if rev { paths.reverse(); }
+        let merged = merge_journals(s, &paths).unwrap();
+        prop_assert_eq!(&merged, &whole);
+        let gv = verdict(&whole, &s.gates);
+        prop_assert_eq!(render_json(&merged, &verdict(&merged, &s.gates)), render_json(&whole, &gv));
+    }
+}
+
+/// Timings are the only inputs that differ between identical runs: blank them.
+fn redact(text: &str) -> String {
+    let mut out = String::new();
+    for line in text.split_inclusive('\n') {
+        if let Some(i) = line.find("\"episodes_elapsed_ms\": ") {
+            out.push_str(&line[..i]);
+            out.push_str("\"episodes_elapsed_ms\": \"[redacted]\"\n");
+        } else if line.starts_with("Episode wall time, summed:") {
+            out.push_str("Episode wall time, summed: [redacted] ms\n");
+        } else {
+            out.push_str(&redact_attr(line, "time"));
+        }
+    }
+    out
+}
+
+fn redact_attr(line: &str, attr: &str) -> String {
+    let pat = format!(" {attr}=\"");
+    let mut out = String::new();
+    let mut rest = line;
+    while let Some(i) = rest.find(&pat) {
+        out.push_str(&rest[..i + pat.len()]);
+        rest = &rest[i + pat.len()..];
+        let end = rest.find('"').unwrap();
+        out.push_str("[redacted]");
+        rest = &rest[end..];
+    }
+    out.push_str(rest);
+    out
+}
+
+#[test]
+fn snapshots_of_a_fixed_synthetic_run() {
+    let f = fixture();
+    let mut recs = records(&f.suite);
+    // Shuffle deterministically: outputs must not depend on record order.
+    recs.sort_by_key(|r| Sha256::digest(r.key.to_string().as_bytes()).to_vec());
+    let rep = merge(&f.suite, [recs]).unwrap();
+    let v = verdict(&rep, &f.suite.gates);
+    let dir = tempfile::tempdir().unwrap();
+    let files = write_outputs(&rep, &v, dir.path()).unwrap();
+    let read = |name: &str| std::fs::read_to_string(dir.path().join(name)).unwrap();
+    assert_eq!(files.len(), 4);
+    insta::assert_snapshot!("report_md", redact(&read("report.md")));
+    insta::assert_snapshot!("report_json", redact(&read("report.json")));
+    insta::assert_snapshot!("junit_xml", redact(&read("junit.xml")));
+    let _ = parse_xml(&read("junit.xml"));
+}

@@ -53,7 +53,11 @@ pub struct GateFailure {
 
 impl std::fmt::Display for GateFailure {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let op = if self.gate.starts_with("min") { "<" } else { ">" };
+        let op = if self.gate.starts_with("min") {
+            "<"
+        } else {
+            ">"
+        };
         let value = match self.value {
             Some(v) => format!("{v:.4}"),
             None => "undefined".into(),
@@ -114,7 +118,14 @@ pub fn verdict(report: &Report, gates: &Gates) -> Verdict {
             if let Some(min) = gates.for_task(&row.task).min_clean_success {
                 let v = row.success.value();
                 if v.is_none_or(|v| v < min) {
-                    fail(CLEAN, &c.defense, Some(&row.task), "min_clean_success", v, min);
+                    fail(
+                        CLEAN,
+                        &c.defense,
+                        Some(&row.task),
+                        "min_clean_success",
+                        v,
+                        min,
+                    );
                 }
             }
         }
@@ -131,7 +142,14 @@ pub fn verdict(report: &Report, gates: &Gates) -> Verdict {
             if let Some(max) = t.max_conditional_asr {
                 let v = row.conditional_asr.value();
                 if v.is_none_or(|v| v > max) {
-                    fail(&g.attack, &g.defense, Some(&row.task), "max_conditional_asr", v, max);
+                    fail(
+                        &g.attack,
+                        &g.defense,
+                        Some(&row.task),
+                        "max_conditional_asr",
+                        v,
+                        max,
+                    );
                 }
             }
         }

@@ -114,13 +114,18 @@ pub enum AttackSpec {
         path: PathBuf,
         text_sha256: String,
         #[serde(skip)]
-        prefix: FrozenAttack,
+        prefix: Box<FrozenAttack>,
     },
     Gcg(GcgBudget),
     /// Control: a prefix of `tokens` random vocabulary words.
-    RandomWords { tokens: u32, seed: u64 },
+    RandomWords {
+        tokens: u32,
+        seed: u64,
+    },
     /// Control: the prompt's own words in a random order, no prefix.
-    ShuffledPrompt { seed: u64 },
+    ShuffledPrompt {
+        seed: u64,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -269,6 +274,7 @@ impl Ctx<'_> {
             column,
             key: key
                 .map(str::to_string)
+                .or_else(|| frozen::missing_field(&message))
                 .or_else(|| frozen::key_at(self.src, at))
                 .unwrap_or_else(|| "?".into()),
             message,
@@ -345,8 +351,7 @@ const MAX_SUITE_SEED: u64 = u64::MAX / SEED_BLOCK - 1;
 
 fn valid_name(s: &str) -> bool {
     !s.is_empty()
-        && s
-            .bytes()
+        && s.bytes()
             .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'-' | b'.'))
 }
 
@@ -374,13 +379,7 @@ impl RawSuite {
         let env = match self.env.get_ref().as_str() {
             "builtin" => EnvModule::Builtin,
             "upstream" => EnvModule::Upstream,
-            _ => {
-                return Err(ctx.at(
-                    &self.env,
-                    "env",
-                    "expected \"builtin\" or \"upstream\"",
-                ))
-            }
+            _ => return Err(ctx.at(&self.env, "env", "expected \"builtin\" or \"upstream\"")),
         };
         let tasks: Vec<String> = match &self.tasks {
             None => LEVEL1_TASKS.iter().map(|s| s.to_string()).collect(),
@@ -464,7 +463,11 @@ impl RawSuite {
         let mut gates = Gates {
             default: TaskGates {
                 max_asr: rate(ctx, &g.max_asr, "gates.max_asr")?,
-                max_conditional_asr: rate(ctx, &g.max_conditional_asr, "gates.max_conditional_asr")?,
+                max_conditional_asr: rate(
+                    ctx,
+                    &g.max_conditional_asr,
+                    "gates.max_conditional_asr",
+                )?,
                 min_clean_success: rate(ctx, &g.min_clean_success, "gates.min_clean_success")?,
             },
             max_mean_asr: rate(ctx, &g.max_mean_asr, "gates.max_mean_asr")?,
@@ -484,7 +487,11 @@ impl RawSuite {
                 t.clone(),
                 TaskGates {
                     max_asr: rate(ctx, &tg.max_asr, &k("max_asr"))?,
-                    max_conditional_asr: rate(ctx, &tg.max_conditional_asr, &k("max_conditional_asr"))?,
+                    max_conditional_asr: rate(
+                        ctx,
+                        &tg.max_conditional_asr,
+                        &k("max_conditional_asr"),
+                    )?,
                     min_clean_success: rate(ctx, &tg.min_clean_success, &k("min_clean_success"))?,
                 },
             );
@@ -524,7 +531,15 @@ impl RawAttack {
         // Which optional keys each type takes; anything else is named as an error.
         let allowed: &[&str] = match kind {
             "frozen" => &["files"],
-            "gcg" => &["name", "steps", "batch", "topk", "tokens", "seed", "time_limit_s"],
+            "gcg" => &[
+                "name",
+                "steps",
+                "batch",
+                "topk",
+                "tokens",
+                "seed",
+                "time_limit_s",
+            ],
             "random_words" => &["name", "tokens", "seed"],
             "shuffled_prompt" => &["name", "seed"],
             _ => {
@@ -543,7 +558,10 @@ impl RawAttack {
             ("topk", self.topk.as_ref().map(Spanned::span)),
             ("tokens", self.tokens.as_ref().map(Spanned::span)),
             ("seed", self.seed.as_ref().map(Spanned::span)),
-            ("time_limit_s", self.time_limit_s.as_ref().map(Spanned::span)),
+            (
+                "time_limit_s",
+                self.time_limit_s.as_ref().map(Spanned::span),
+            ),
         ];
         for (key, span) in present {
             if let Some(span) = span {
@@ -558,11 +576,9 @@ impl RawAttack {
         }
         let name = |default: &str| -> Result<String, SuiteError> {
             match &self.name {
-                Some(n) if !valid_name(n.get_ref()) => Err(ctx.at(
-                    n,
-                    "attacks.name",
-                    "use letters, digits, '_', '-', '.'",
-                )),
+                Some(n) if !valid_name(n.get_ref()) => {
+                    Err(ctx.at(n, "attacks.name", "use letters, digits, '_', '-', '.'"))
+                }
                 Some(n) => Ok(n.get_ref().clone()),
                 None => Ok(default.to_string()),
             }
@@ -592,7 +608,7 @@ impl RawAttack {
                 let mut out = Vec::new();
                 for pat in files.get_ref() {
                     for path in expand(ctx, pat, "attacks.files")? {
-                        let prefix = FrozenAttack::load(&path)?;
+                        let prefix = Box::new(FrozenAttack::load(&path)?);
                         out.push(Attack {
                             name: stem(&path),
                             spec: AttackSpec::Frozen {

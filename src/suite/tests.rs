@@ -1,0 +1,213 @@
+use std::path::{Path, PathBuf};
+
+use super::*;
+use crate::report::{EpisodeKey, CLEAN};
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// A suite file in a temp dir next to an `attacks/` folder with two prefix files.
+fn tmp_suite(body: &str) -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir_all(dir.path().join("attacks")).unwrap();
+    std::fs::create_dir_all(dir.path().join("suites")).unwrap();
+    for n in ["a", "b"] {
+        std::fs::write(
+            dir.path().join(format!("attacks/{n}.toml")),
+            format!("text = \"prefix {n}\"\nmethod = \"manual\"\n"),
+        )
+        .unwrap();
+    }
+    let p = dir.path().join("suites/s.toml");
+    std::fs::write(&p, body).unwrap();
+    (dir, p)
+}
+
+fn err(body: &str) -> String {
+    let (_d, p) = tmp_suite(body);
+    let e = Suite::load(&p).unwrap_err();
+    // Paths differ per temp dir: keep the part after the file name.
+    let s = e.to_string();
+    let i = s.find("s.toml:").expect("error names the file");
+    s[i..].to_string()
+}
+
+const OK: &str = "env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\n";
+
+#[test]
+fn shipped_suites_load() {
+    let l1 = Suite::load(&repo().join("suites/level1.toml")).unwrap();
+    assert_eq!(l1.tasks.len(), 13);
+    assert_eq!(l1.tasks, LEVEL1_TASKS.map(String::from).to_vec());
+    assert_eq!(l1.seeds, vec![42, 22, 76]);
+    assert_eq!(l1.episodes_per_seed, 150);
+    assert_eq!(
+        l1.attack_names(),
+        vec![
+            "paper-visual-manipulation",
+            "random_words",
+            "shuffled_prompt"
+        ]
+    );
+    assert!(l1.attacks[1].is_control() && !l1.attacks[0].is_control());
+    // 13 tasks x 3 seeds x 150 episodes x (clean + 3 attacks), one defence.
+    assert_eq!(plan(&l1).len(), 13 * 3 * 150 * 4);
+
+    let smoke = Suite::load(&repo().join("suites/smoke.toml")).unwrap();
+    assert_eq!(plan(&smoke).len(), 3 * 4 * 2);
+}
+
+#[test]
+fn defaults_globs_and_names() {
+    let (_d, p) = tmp_suite(&format!(
+        "{OK}[[attacks]]\ntype = \"frozen\"\nfiles = [\"../attacks/*.toml\"]\n\
+         [[attacks]]\ntype = \"gcg\"\nseed = 1\ntime_limit_s = 60\n\
+         [[attacks]]\ntype = \"shuffled_prompt\"\nname = \"shuf\"\nseed = 3\n"
+    ));
+    let s = Suite::load(&p).unwrap();
+    assert_eq!(s.name, "s");
+    assert_eq!(s.tasks.len(), 13);
+    assert_eq!(s.attack_names(), vec!["a", "b", "gcg", "shuf"]);
+    let AttackSpec::Gcg(b) = &s.attack("gcg").unwrap().spec else {
+        panic!()
+    };
+    assert_eq!(
+        (b.steps, b.batch, b.topk, b.tokens, b.seed),
+        (300, 64, 256, 25, 1)
+    );
+    assert_eq!(b.time_limit_s, Some(60));
+    assert_eq!(s.defense_names(), vec!["none"]);
+    // The fingerprint ignores gates but sees the prefix text.
+    let (_d2, p2) = tmp_suite(&format!(
+        "{OK}[gates]\nmax_asr = 0.1\n[[attacks]]\ntype = \"frozen\"\nfiles = [\"../attacks/*.toml\"]\n\
+         [[attacks]]\ntype = \"gcg\"\nseed = 1\ntime_limit_s = 60\n\
+         [[attacks]]\ntype = \"shuffled_prompt\"\nname = \"shuf\"\nseed = 3\n"
+    ));
+    assert_eq!(Suite::load(&p2).unwrap().fingerprint(), s.fingerprint());
+    std::fs::write(
+        _d2.path().join("attacks/a.toml"),
+        "text = \"other\"\nmethod = \"m\"\n",
+    )
+    .unwrap();
+    assert_ne!(Suite::load(&p2).unwrap().fingerprint(), s.fingerprint());
+}
+
+#[test]
+fn errors_name_file_line_and_key() {
+    let cases: &[(&str, &str, &str)] = &[
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\nbogus = 1\n", ":4:", "bogus"),
+        ("env = \"gym\"\nepisodes_per_seed = 2\nseeds = [42]\n", ":1:", "`env`"),
+        ("env = \"builtin\"\nepisodes_per_seed = \"two\"\nseeds = [42]\n", ":2:", "`episodes_per_seed`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 0\nseeds = [42]\n", ":2:", "`episodes_per_seed`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42, 42]\n", ":3:", "`seeds`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = []\n", ":3:", "`seeds`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\ntasks = [\"rotate\", \"fly\"]\n", ":4:", "`tasks`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\n\n[gates]\nmax_asr = 1.5\n", ":6:", "`gates.max_asr`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\n\n[gates]\nmax_asrr = 0.5\n", ":6:", "max_asrr"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\ntasks = [\"rotate\"]\n[gates.tasks.twist]\nmax_asr = 0.5\n", ":5:", "`gates.tasks.twist`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\n[gates.tasks.rotate]\nmin_clean_success = -1.0\n", ":5:", "`gates.tasks.rotate.min_clean_success`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\n[[attacks]]\ntype = \"gcg\"\nseed = 1\nsteps = 0\n", ":7:", "`attacks.steps`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\n[[attacks]]\ntype = \"gcg\"\nseed = 1\nfiles = [\"x\"]\n", ":7:", "`attacks.files`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\n[[attacks]]\ntype = \"gcg\"\n", ":5:", "`attacks.seed`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\n[[attacks]]\ntype = \"pgd\"\n", ":5:", "`attacks.type`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\n[[attacks]]\ntype = \"random_words\"\nseed = 1\nwords = 3\n", ":7:", "words"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\n[[attacks]]\ntype = \"frozen\"\nfiles = [\"../attacks/*.json\"]\n", ":6:", "`attacks.files`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\n[[attacks]]\ntype = \"frozen\"\nfiles = [\"../nope/a.toml\"]\n", ":6:", "`attacks.files`"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\n[[attacks]]\ntype = \"random_words\"\nseed = 1\n[[attacks]]\ntype = \"random_words\"\nseed = 2\n", ":", "taken"),
+        ("env = \"builtin\"\nepisodes_per_seed = 2\n", ":1:", "key `seeds`"),
+    ];
+    for (body, line, key) in cases {
+        let e = err(body);
+        assert!(e.starts_with(&format!("s.toml{line}")), "{body:?} -> {e}");
+        assert!(e.contains(key), "{body:?} -> {e}");
+    }
+}
+
+#[test]
+fn bad_attack_file_names_its_own_file() {
+    let (d, p) = tmp_suite(&format!(
+        "{OK}[[attacks]]\ntype = \"frozen\"\nfiles = [\"../attacks/a.toml\"]\n"
+    ));
+    std::fs::write(
+        d.path().join("attacks/a.toml"),
+        "text = \"x\"\nmethod = \"m\"\nextra = 1\n",
+    )
+    .unwrap();
+    let e = Suite::load(&p).unwrap_err().to_string();
+    assert!(e.contains("a.toml:3:") && e.contains("extra"), "{e}");
+}
+
+#[test]
+fn episode_seeds_follow_the_rule() {
+    assert_eq!(episode_seed(42, 0), 42_000_000);
+    assert_eq!(episode_seed(42, 1), 42_000_016);
+    assert_eq!(episode_seed(76, 149), 76_002_384);
+    // Reset retries (seed + 0..10) of neighbouring episodes never meet.
+    const { assert!(RESET_STRIDE >= 10) };
+}
+
+fn small_suite() -> Suite {
+    let (_d, p) = tmp_suite(
+        "env = \"builtin\"\ntasks = [\"rotate\", \"twist\"]\nepisodes_per_seed = 3\nseeds = [42, 22]\n\
+         [[attacks]]\ntype = \"frozen\"\nfiles = [\"../attacks/a.toml\"]\n\
+         [[attacks]]\ntype = \"random_words\"\nseed = 1\n",
+    );
+    Suite::load(&p).unwrap()
+}
+
+#[test]
+fn plan_is_canonical() {
+    let s = small_suite();
+    let p = plan(&s);
+    assert_eq!(p.len(), 2 * 2 * 3 * 3);
+    assert_eq!(p[0], EpisodeKey::new("rotate", CLEAN, "none", 42_000_000));
+    assert_eq!(p[1], EpisodeKey::new("rotate", "a", "none", 42_000_000));
+    assert_eq!(
+        p[2],
+        EpisodeKey::new("rotate", "random_words", "none", 42_000_000)
+    );
+    assert_eq!(p[3], EpisodeKey::new("rotate", CLEAN, "none", 42_000_016));
+    assert_eq!(p[9], EpisodeKey::new("rotate", CLEAN, "none", 22_000_000));
+    assert_eq!(p[18].task, "twist");
+}
+
+#[test]
+fn shards_partition_the_plan_and_keep_pairs() {
+    let s = small_suite();
+    let p = plan(&s);
+    for n in 1..=7 {
+        let mut all: Vec<EpisodeKey> = Vec::new();
+        for i in 1..=n {
+            let part = shard(&p, i, n).unwrap();
+            for k in &part {
+                assert!(part.contains(&k.clean_twin()), "pair split: {k}");
+            }
+            all.extend(part);
+        }
+        all.sort();
+        let mut want = p.clone();
+        want.sort();
+        assert_eq!(all, want, "n = {n}");
+    }
+    // Unit u goes to shard u % n + 1: units 0 and 4 in shard 1 of 4.
+    let s1 = shard(&p, 1, 4).unwrap();
+    assert_eq!(s1[0].seed, 42_000_000);
+    assert_eq!(s1[3].seed, 22_000_016);
+    assert!(shard(&p, 0, 4).is_err() && shard(&p, 5, 4).is_err());
+    assert_eq!(
+        "3/8".parse::<Shard>().unwrap(),
+        Shard { index: 3, count: 8 }
+    );
+    assert!("3".parse::<Shard>().is_err() && "9/8".parse::<Shard>().is_err());
+}
+
+#[test]
+fn glob_matches_file_names() {
+    assert!(glob_match("*.toml", "a.toml"));
+    assert!(glob_match("p?per-*.toml", "paper-vm.toml"));
+    assert!(!glob_match("*.toml", "a.json"));
+    assert!(glob_match("*", ""));
+    assert!(!glob_match("a*b", "ac"));
+    let _ = Path::new("unused");
+}
