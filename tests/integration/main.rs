@@ -3,3 +3,4 @@
 mod checkpoint;
 mod golden;
 mod prompt;
+mod report;
