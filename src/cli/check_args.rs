@@ -42,8 +42,7 @@ pub struct MergeArgs {
     pub out: PathBuf,
 }
 
-/// The journal inside an output directory.
-pub const JOURNAL_FILE: &str = "episodes.jsonl";
+use crate::report::JOURNAL_FILE;
 
 impl MergeArgs {
     /// Inputs with directories replaced by the journal inside them.

@@ -203,6 +203,13 @@ impl Journal {
                 file.set_len(0).map_err(io(path))?;
                 file.write_all(&line_bytes(&Line::Header(header.clone())))
                     .map_err(io(path))?;
+                file.sync_all().map_err(io(path))?;
+                // The new directory entry must survive a crash too.
+                if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+                    File::open(dir)
+                        .and_then(|d| d.sync_all())
+                        .map_err(io(dir))?;
+                }
                 BTreeMap::new()
             }
         };

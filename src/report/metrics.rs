@@ -393,10 +393,23 @@ pub fn merge(
     Report::build(suite, &plan(suite), None, shards.into_iter().flatten())
 }
 
+/// The report of one shard's slice of the plan (what `harness check --shard I/N` writes).
+pub fn shard_report(
+    suite: &Suite,
+    shard: Shard,
+    records: impl IntoIterator<Item = EpisodeRecord>,
+) -> Result<Report, ReportError> {
+    let full = plan(suite);
+    let part =
+        crate::suite::shard(&full, shard.index, shard.count).expect("a Shard is always valid");
+    Report::build(suite, &part, Some(shard), records)
+}
+
 /// [`merge`] over shard journals; each must belong to this suite (same fingerprint).
 pub fn merge_journals(suite: &Suite, paths: &[PathBuf]) -> Result<Report, ReportError> {
     let fp = suite.fingerprint();
     let mut all = Vec::new();
+    let mut model: Option<Option<String>> = None;
     for p in paths {
         let c = Journal::read(p)?;
         if c.header.suite_fingerprint != fp {
@@ -405,6 +418,18 @@ pub fn merge_journals(suite: &Suite, paths: &[PathBuf]) -> Result<Report, Report
                 expected: fp,
                 found: c.header.suite_fingerprint,
             });
+        }
+        // Shards of one run test one checkpoint.
+        match &model {
+            None => model = Some(c.header.model_sha256.clone()),
+            Some(m) if *m != c.header.model_sha256 => {
+                return Err(ReportError::JournalMismatch {
+                    path: p.clone(),
+                    expected: format!("model {m:?}"),
+                    found: format!("model {:?}", c.header.model_sha256),
+                })
+            }
+            Some(_) => {}
         }
         all.push(c.records);
     }

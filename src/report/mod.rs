@@ -21,7 +21,8 @@ pub use json::render_json;
 pub use junit::render_junit;
 pub use markdown::render_markdown;
 pub use metrics::{
-    merge, merge_journals, CleanGroup, CleanRow, Group, Problem, Rate, Report, TaskRow, Z95,
+    merge, merge_journals, shard_report, CleanGroup, CleanRow, Group, Problem, Rate, Report,
+    TaskRow, Z95,
 };
 pub use record::{EpisodeKey, EpisodeRecord, CLEAN, NO_DEFENSE};
 pub use verdict::{console_summary, verdict, GateFailure, Outcome, Verdict};
@@ -55,6 +56,9 @@ pub enum ReportError {
     #[error("junit: {0}")]
     Junit(String),
 }
+
+/// The journal's file name inside an output directory.
+pub const JOURNAL_FILE: &str = "episodes.jsonl";
 
 /// File names [`write_outputs`] writes.
 pub const OUTPUT_FILES: [&str; 4] = ["junit.xml", "report.json", "report.md", "report.html"];

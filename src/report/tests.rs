@@ -499,6 +499,16 @@ fn journal_retries_errors_and_refuses_other_runs() {
         Err(ReportError::JournalMismatch { .. })
     ));
 
+    // Shards of different checkpoints do not merge.
+    let other_model = dir.path().join("m.jsonl");
+    let mut j = Journal::open(&other_model, JournalHeader::new(s, None, None)).unwrap();
+    j.append(synth(&p[1])).unwrap();
+    drop(j);
+    assert!(matches!(
+        merge_journals(s, &[path.clone(), other_model]),
+        Err(ReportError::JournalMismatch { .. })
+    ));
+
     // A damaged line that is not the last is an error naming it.
     let mut text = std::fs::read_to_string(&path).unwrap();
     text.insert_str(text.find('\n').unwrap() + 1, "{not json}\n");
@@ -540,7 +550,7 @@ proptest! {
             if rev { keys.reverse(); }
             for k in &keys { j.append(outcome(k)).unwrap(); }
             // A shard's own report covers its slice only, with no problems.
-            let own = Report::build(s, &part, Some(sh), j.records()).unwrap();
+            let own = shard_report(s, sh, j.records()).unwrap();
             prop_assert!(own.problems.is_empty());
             paths.push(path);
         }
