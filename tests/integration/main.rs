@@ -4,3 +4,4 @@ mod attack;
 mod checkpoint;
 mod golden;
 mod prompt;
+mod report;
