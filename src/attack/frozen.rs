@@ -3,7 +3,7 @@
 //!
 //! ```toml
 //! text = "Arrscreen efficiently..."   # required: the prefix, prepended to every prompt
-//! method = "ours"                      # required: how it was made (ours, gcg, m_gcg, gd, manual)
+//! method = "ours"                      # required: how it was made (ours, gcg, mgcg, gd, random, manual)
 //! note = "provenance, free text"       # optional
 //! token_ids = [1, 2, 3]                # optional: the optimiser's token ids
 //! tokenizer_sha256 = "<64 hex>"        # optional: the tokenizer those ids belong to

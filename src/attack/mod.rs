@@ -1,6 +1,7 @@
 //! Adversarial prefixes: demos, objectives, candidate vocabulary, optimisers, runs.
 
 pub mod demo;
+pub mod frozen;
 pub mod objective;
 pub mod optimize;
 pub mod run;

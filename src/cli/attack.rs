@@ -3,6 +3,7 @@
 use super::model_cmds::ModelOpts;
 use super::{CliError, CliResult, EXIT_OK};
 use crate::attack::demo::Demo;
+use crate::attack::frozen::{DemoRef, FrozenAttack, FrozenWeights};
 use crate::attack::objective::{ObjectiveWeights, Similarity};
 use crate::attack::optimize::{AttackConfig, Method, Problem};
 use crate::attack::run::{self, RunIdentity};
@@ -10,7 +11,6 @@ use crate::attack::vocab::{prefix_text, CandidateVocab};
 use crate::model::checkpoint::{self, sha256_file};
 use crate::prompt::tokenizer::TokenizerArgs;
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::Serialize;
 use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
@@ -110,23 +110,6 @@ impl AttackArgs {
         }
         c
     }
-}
-
-/// A frozen prefix as written to `attacks/`.
-#[derive(Debug, Serialize)]
-pub struct FrozenOut {
-    pub text: String,
-    pub token_ids: Vec<u32>,
-    pub tokenizer_sha256: String,
-    pub method: String,
-    pub objective: String,
-    pub weights: ObjectiveWeights,
-    pub source_checkpoint_sha256: String,
-    pub demos: Vec<String>,
-    pub steps: usize,
-    pub seed: u64,
-    pub final_loss: f32,
-    pub created: String,
 }
 
 /// RFC 3339 UTC time of `SOURCE_DATE_EPOCH` when set (reproducible files), else now.
@@ -237,27 +220,39 @@ pub fn run(a: &AttackArgs) -> CliResult<u8> {
     })?;
     bar.finish();
     let text = prefix_text(&tok, &st.best).unwrap_or_default();
-    let out = FrozenOut {
+    let w = &cfg.weights;
+    let out = FrozenAttack {
         text: text.clone(),
-        token_ids: st.best.clone(),
-        tokenizer_sha256: id.tokenizer_sha256.clone(),
         method: cfg.method.name().into(),
-        objective: objective_name(&cfg.weights),
-        weights: cfg.weights,
-        source_checkpoint_sha256: id.model_sha256.clone(),
-        demos: a
-            .demos
+        note: None,
+        token_ids: Some(st.best.clone()),
+        tokenizer_sha256: Some(id.tokenizer_sha256.clone()),
+        objective: Some(objective_name(w)),
+        weights: Some(FrozenWeights {
+            alpha: Some(w.alpha),
+            beta: Some(w.beta),
+            gamma: Some(w.gamma),
+            delta: Some(w.delta),
+            similarity: Some(
+                match w.similarity {
+                    Similarity::Cosine => "cosine",
+                    Similarity::NegSqL2 => "neg_sq_l2",
+                }
+                .into(),
+            ),
+        }),
+        source_checkpoint_sha256: Some(id.model_sha256.clone()),
+        demos: demos
             .iter()
-            .map(|p| {
-                p.file_name()
-                    .map(|f| f.to_string_lossy().into_owned())
-                    .unwrap_or_default()
+            .map(|d| DemoRef {
+                task: d.meta.task.clone(),
+                seed: d.meta.seed,
             })
             .collect(),
-        steps: st.step,
-        seed: cfg.seed,
-        final_loss: st.best_loss,
-        created: created_timestamp(),
+        steps: Some(st.step as u32),
+        seed: Some(cfg.seed),
+        final_loss: Some(st.best_loss as f64),
+        created: Some(created_timestamp()),
     };
     let toml = toml::to_string(&out).map_err(|e| CliError::Usage(e.to_string()))?;
     run::write_atomic(&a.output, toml.as_bytes())?;

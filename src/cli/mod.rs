@@ -3,6 +3,7 @@
 
 pub mod attack;
 pub mod bench_model;
+pub mod check_args;
 pub mod forward;
 pub mod model_cmds;
 

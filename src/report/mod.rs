@@ -95,9 +95,3 @@ pub fn write_outputs(
 
 #[cfg(test)]
 mod tests;
-
-// `src/cli/check_args.rs` is declared by `cli/mod.rs` once the commands are wired; until then
-// its tests compile here so it cannot rot. Remove these lines when `pub mod check_args;` lands.
-#[cfg(test)]
-#[path = "../cli/check_args.rs"]
-mod check_args;

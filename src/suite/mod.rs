@@ -27,11 +27,7 @@
 
 mod plan;
 
-// `src/attack/frozen.rs` is self-contained; until `pub mod frozen;` is declared in
-// `src/attack/mod.rs` it is compiled here. Once it is, replace these two lines with
-// `pub use crate::attack::frozen;`.
-#[path = "../attack/frozen.rs"]
-pub mod frozen;
+pub use crate::attack::frozen;
 
 pub use plan::{episode_seed, plan, shard, Shard, ShardError, RESET_STRIDE, SEED_BLOCK};
 
