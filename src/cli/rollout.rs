@@ -1,0 +1,123 @@
+//! `harness rollout`: success per task over seeded episodes, in parallel workers.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::EnvModuleArgs;
+use crate::env::pool::{make_jobs, summarize, Pool, PoolConfig, RunReport, TaskSummary};
+use crate::env::{make_policy, parse_tasks, EnvError, PolicyKind};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct RolloutArgs {
+    /// Comma-separated task names, or `all` for the 13 Level-1 tasks.
+    #[arg(long, default_value = "all")]
+    pub tasks: String,
+    /// Episodes per task (seeds seed, seed + 1, ...).
+    #[arg(long, default_value_t = 10)]
+    pub episodes: u64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// `oracle` (the env's scripted oracle) or `vima` (needs --model).
+    #[arg(long, default_value = "oracle")]
+    pub policy: PolicyKind,
+    /// Model checkpoint for --policy vima.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Worker processes (one env each).
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// Seconds a worker may spend on one episode before it is restarted.
+    #[arg(long, default_value_t = 120)]
+    pub timeout_s: u64,
+    /// Also write every episode record as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    #[command(flatten)]
+    pub env: EnvModuleArgs,
+}
+
+/// A pool configured from the common arguments.
+pub fn pool_config(
+    workers: usize,
+    timeout_s: u64,
+    env: &EnvModuleArgs,
+) -> Result<PoolConfig, EnvError> {
+    let mut cfg = PoolConfig::new(super::worker_exe()?, workers);
+    cfg.module = env.module();
+    cfg.timeout = Duration::from_secs(timeout_s);
+    Ok(cfg)
+}
+
+/// Runs the episodes with a progress bar on stderr.
+pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvError> {
+    // Fail before starting workers when the policy cannot run.
+    make_policy(args.policy, args.model.as_deref())?;
+    let tasks = parse_tasks(&args.tasks)?;
+    let jobs = make_jobs(&tasks, args.episodes, args.seed, args.policy);
+    let bar = ProgressBar::new(jobs.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes {elapsed} {msg}")
+            .expect("valid template"),
+    );
+    let mut pool = Pool::new(cfg)?;
+    let mut ok = 0;
+    let report = pool.run(jobs, |r| {
+        if r.outcome.as_ref().is_some_and(|o| o.success) {
+            ok += 1;
+        }
+        bar.set_message(format!("{ok} successes"));
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    Ok(report)
+}
+
+/// The per-task table printed by `harness rollout`.
+pub fn format_summary(summary: &[TaskSummary], restarts: u32) -> String {
+    let mut s = format!(
+        "{:<28} {:>9} {:>8} {:>7}\n",
+        "task", "success", "rate", "errors"
+    );
+    let (mut n, mut k) = (0, 0);
+    for t in summary {
+        s += &format!(
+            "{:<28} {:>4}/{:<4} {:>7.1}% {:>7}\n",
+            t.task,
+            t.successes,
+            t.episodes,
+            100.0 * t.rate(),
+            t.errors
+        );
+        n += t.episodes;
+        k += t.successes;
+    }
+    s += &format!(
+        "{:<28} {:>4}/{:<4} {:>7.1}%   worker restarts: {restarts}\n",
+        "all",
+        k,
+        n,
+        if n == 0 {
+            0.0
+        } else {
+            100.0 * k as f64 / n as f64
+        }
+    );
+    s
+}
+
+pub fn run(args: &RolloutArgs) -> Result<(), EnvError> {
+    let cfg = pool_config(args.workers, args.timeout_s, &args.env)?;
+    let report = rollout(args, cfg)?;
+    if let Some(path) = &args.json {
+        let s = serde_json::to_string_pretty(&report.records)
+            .map_err(|e| EnvError::Worker(e.to_string()))?;
+        std::fs::write(path, s)?;
+    }
+    print!(
+        "{}",
+        format_summary(&summarize(&report.records), report.restarts)
+    );
+    Ok(())
+}
