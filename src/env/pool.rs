@@ -243,7 +243,8 @@ impl Worker {
                     return Err(format!("no answer within {:?}", timeout))
                 }
                 Err(RecvTimeoutError::Disconnected) => {
-                    return Err("worker exited".to_string());
+                    let status = self.child.wait().map(|s| s.to_string()).unwrap_or_default();
+                    return Err(format!("worker exited ({status})"));
                 }
             }
         }

@@ -1,0 +1,439 @@
+//! The built-in simulator suite through the Rust side: oracle success on all 13 Level-1 tasks,
+//! prompts, shapes, determinism, the module switch, and worker fault tolerance.
+
+use std::collections::{BTreeSet, HashMap};
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Duration;
+
+use vima_harness::env::pool::{make_jobs, summarize, Pool, PoolConfig};
+use vima_harness::env::python::{EnvModule, PyEnv};
+use vima_harness::env::{
+    run_episode, EpisodeEnv, OraclePolicy, PlaceholderType, PolicyKind, LEVEL1_TASKS, RGB_LEN,
+    SEGM_LEN,
+};
+
+const EXE: &str = env!("CARGO_BIN_EXE_harness");
+const LEVEL1_JSON: &str = include_str!("../../src/env/python/vima_sim/level1.json");
+
+fn pool(workers: usize) -> Pool {
+    Pool::new(PoolConfig::new(PathBuf::from(EXE), workers)).expect("pool")
+}
+
+fn list(task: &str, key: &str) -> Vec<String> {
+    let v: serde_json::Value = serde_json::from_str(LEVEL1_JSON).unwrap();
+    serde_json::from_value(v[task][key].clone()).unwrap()
+}
+
+fn placeholders(prompt: &str) -> BTreeSet<String> {
+    let mut out = BTreeSet::new();
+    let mut rest = prompt;
+    while let Some(i) = rest.find('{') {
+        let j = rest[i..].find('}').expect("closed placeholder") + i;
+        out.insert(rest[i + 1..j].to_string());
+        rest = &rest[j + 1..];
+    }
+    out
+}
+
+/// Does the prompt follow the task's template, with valid text substitutions?
+fn follows_template(task: &str, p: &str) -> bool {
+    let one_of = |cands: Vec<String>| cands.iter().any(|c| c == p);
+    match task {
+        "visual_manipulation" => p == "Put the {dragged_obj_1} into the {base_obj}.",
+        "scene_understanding" => {
+            let Some(mid) = p
+                .strip_prefix("Put the ")
+                .and_then(|s| s.strip_suffix(" object."))
+            else {
+                return false;
+            };
+            let Some((d, b)) = mid.split_once(" object in {scene} into the ") else {
+                return false;
+            };
+            list(task, "possible_dragged_obj_texture").contains(&d.to_string())
+                && list(task, "possible_base_obj_texture").contains(&b.to_string())
+                && d != b
+        }
+        "rotate" => one_of(
+            [30, 60, 90, 120, 150]
+                .iter()
+                .map(|a| format!("Rotate the {{dragged_obj}} {a} degrees."))
+                .collect(),
+        ),
+        "rearrange" => p == "Rearrange to this {scene}.",
+        "rearrange_then_restore" => {
+            p == "Rearrange objects to this setup {scene} and then restore."
+        }
+        "novel_noun" => {
+            let words = ["dax", "blicket", "wug", "zup"];
+            let mut c = Vec::new();
+            for a in words {
+                for b in words.iter().filter(|b| **b != a) {
+                    let d1 = format!("This is a {a} {{dragged_obj_1}}.");
+                    let d2 = format!("This is a {b} {{base_obj}}.");
+                    let end = format!("Put a {a} into a {b}.");
+                    c.push(format!("{d1} {d2} {end}"));
+                    c.push(format!("{d2} {d1} {end}"));
+                }
+            }
+            one_of(c)
+        }
+        "twist" => one_of(
+            list(task, "possible_dragged_obj_texture")
+                .iter()
+                .map(|t| {
+                    format!(
+                        "\"Twist\" is defined as rotating object a specific angle. For examples: \
+                         From {{before_twist_1}} to {{after_twist_1}}. From {{before_twist_2}} to \
+                         {{after_twist_2}}. From {{before_twist_3}} to {{after_twist_3}}. Now \
+                         twist all {t} objects."
+                    )
+                })
+                .collect(),
+        ),
+        "follow_order" => p == "Stack objects in this order {frame_0} {frame_1} {frame_2}.",
+        "sweep_without_exceeding" => one_of(
+            ["any", "one", "two", "three", "all"]
+                .iter()
+                .map(|d| {
+                    format!(
+                        "Sweep {d} {{swept_obj}} into {{bounds}} without exceeding {{constraint}}."
+                    )
+                })
+                .collect(),
+        ),
+        "same_shape" => p == "Put all objects with the same profile as {base_obj} into it.",
+        "manipulate_old_neighbor" => one_of(
+            ["north", "south", "west", "east"]
+                .iter()
+                .map(|d| {
+                    format!(
+                        "First put {{dragged_obj}} into {{base_obj}} then put the object that was \
+                         previously at its {d} into the same {{base_obj}}."
+                    )
+                })
+                .collect(),
+        ),
+        "pick_in_order_then_restore" => {
+            p == "Put {dragged_obj} into {base_obj_1} then {base_obj_2}. Finally restore it into \
+                  its original container."
+        }
+        "novel_adj" => {
+            let mut c = Vec::new();
+            for adj in ["daxer", "blicker", "modier", "kobar"] {
+                for adv in ["", "less "] {
+                    let demo: Vec<String> = (1..=3)
+                        .map(|i| {
+                            format!(
+                                "{{demo_blicker_obj_{i}}} is {adj} than {{demo_less_blicker_obj_{i}}}."
+                            )
+                        })
+                        .collect();
+                    c.push(format!(
+                        "{} Put the {adv}{adj} {{dragged_obj}} into the {{base_obj}}.",
+                        demo.join(" ")
+                    ));
+                }
+            }
+            one_of(c)
+        }
+        _ => false,
+    }
+}
+
+fn scene_task(task: &str) -> bool {
+    matches!(
+        task,
+        "scene_understanding" | "rearrange" | "rearrange_then_restore" | "twist" | "follow_order"
+    )
+}
+
+#[test]
+fn oracle_succeeds_on_every_level1_task() {
+    let tasks: Vec<String> = LEVEL1_TASKS.iter().map(|s| s.to_string()).collect();
+    let jobs = make_jobs(&tasks, 50, 0, PolicyKind::Oracle);
+    let t0 = std::time::Instant::now();
+    let report = pool(2).run(jobs, |_| {}).expect("run");
+    eprintln!(
+        "13 x 50 oracle episodes, 2 workers: {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
+    assert_eq!(report.records.len(), 13 * 50);
+    let summary = summarize(&report.records);
+    for s in &summary {
+        eprintln!("{:<28} {}/{}", s.task, s.successes, s.episodes);
+    }
+    for s in &summary {
+        assert_eq!(s.errors, 0, "{}: errors", s.task);
+        assert!(
+            s.rate() >= 0.95,
+            "{}: oracle success {}/{}",
+            s.task,
+            s.successes,
+            s.episodes
+        );
+    }
+}
+
+#[test]
+fn prompts_assets_and_observations_match_the_spec() {
+    let module = EnvModule::default();
+    for task in LEVEL1_TASKS {
+        let mut env = PyEnv::new(&module, task, 0).expect("make");
+        for seed in 0..4 {
+            let r = env.reset(seed).expect("reset");
+            assert!(
+                follows_template(task, &r.prompt),
+                "{task}: prompt {:?}",
+                r.prompt
+            );
+            let names: BTreeSet<String> = r.prompt_assets.keys().cloned().collect();
+            assert_eq!(
+                names,
+                placeholders(&r.prompt),
+                "{task}: assets vs placeholders"
+            );
+            for (name, a) in &r.prompt_assets {
+                for v in 0..2 {
+                    assert_eq!(a.rgb[v].len(), RGB_LEN, "{task}/{name}");
+                    assert_eq!(a.segm[v].len(), SEGM_LEN, "{task}/{name}");
+                }
+                let want = if scene_task(task) {
+                    PlaceholderType::Scene
+                } else {
+                    PlaceholderType::Object
+                };
+                assert_eq!(a.placeholder_type, want, "{task}/{name}");
+                match a.placeholder_type {
+                    PlaceholderType::Object => {
+                        // one object, id 0, on a white background with segm 255
+                        assert_eq!(a.obj_info.len(), 1);
+                        assert_eq!(a.obj_info[0].obj_id, 0);
+                        let ids: BTreeSet<u8> = a.segm[1].iter().copied().collect();
+                        assert_eq!(ids, BTreeSet::from([0, 255]), "{task}/{name} top ids");
+                        assert_eq!(a.rgb[1][0], 255, "{task}/{name}: white background");
+                    }
+                    PlaceholderType::Scene => {
+                        let ids: Vec<i64> = a.obj_info.iter().map(|o| o.obj_id).collect();
+                        assert_eq!(ids, (2..2 + ids.len() as i64).collect::<Vec<_>>());
+                    }
+                }
+            }
+            // observation: rgb/segm per view, only plane, table and task objects visible
+            let m = &r.meta;
+            assert_eq!(m.n_objects, m.obj_id_to_info.len(), "{task}");
+            assert_eq!((m.action_low, m.action_high), ([0.25, -0.5], [0.75, 0.5]));
+            let sweep = task == "sweep_without_exceeding";
+            assert_eq!(r.obs.ee, u8::from(sweep), "{task}: ee");
+            assert_eq!(
+                m.end_effector_type,
+                if sweep { "spatula" } else { "suction" }
+            );
+            let first_id = if sweep { 4 } else { 5 };
+            assert_eq!(*m.obj_id_to_info.keys().next().unwrap(), first_id, "{task}");
+            for v in 0..2 {
+                assert_eq!(r.obs.rgb[v].len(), RGB_LEN);
+                assert_eq!(r.obs.segm[v].len(), SEGM_LEN);
+                for id in r.obs.segm[v].iter().collect::<BTreeSet<_>>() {
+                    let id = i64::from(*id);
+                    assert!(
+                        id <= 1 || m.obj_id_to_info.contains_key(&id),
+                        "{task}: segm id {id} is not a task object"
+                    );
+                }
+            }
+            // ground plane light grey, table dark grey, as the spec's renderer
+            assert_eq!(r.obs.rgb[1][0], 239, "{task}: plane");
+            assert_eq!(r.obs.rgb[1][64 * 256 + 5], 47, "{task}: table");
+            assert_eq!(r.oracle_max_steps, oracle_max_steps(task), "{task}");
+        }
+    }
+}
+
+fn oracle_max_steps(task: &str) -> u32 {
+    match task {
+        "rearrange" | "twist" => 5,
+        "rearrange_then_restore" | "sweep_without_exceeding" => 8,
+        "follow_order"
+        | "same_shape"
+        | "manipulate_old_neighbor"
+        | "pick_in_order_then_restore" => 4,
+        _ => 3,
+    }
+}
+
+#[test]
+fn same_seed_gives_identical_observations() {
+    let module = EnvModule::default();
+    for task in ["twist", "sweep_without_exceeding", "rearrange_then_restore"] {
+        let mut hashes = HashMap::new();
+        for round in 0..2 {
+            // a fresh env each round: nothing may leak from an earlier episode
+            let mut env = PyEnv::new(&module, task, 0).expect("make");
+            for seed in [3, 4] {
+                let o = run_episode(&mut env, &mut OraclePolicy, seed).expect("episode");
+                if round == 0 {
+                    hashes.insert(seed, o.trace_hash);
+                } else {
+                    assert_eq!(hashes[&seed], o.trace_hash, "{task} seed {seed}");
+                }
+            }
+        }
+        assert_ne!(hashes[&3], hashes[&4], "{task}: seeds differ");
+    }
+    // and across processes: the pool's workers agree with this process
+    let jobs = make_jobs(&["rotate".to_string()], 3, 7, PolicyKind::Oracle);
+    let report = pool(1).run(jobs, |_| {}).expect("run");
+    let mut env = PyEnv::new(&module, "rotate", 0).expect("make");
+    for r in &report.records {
+        let here = run_episode(&mut env, &mut OraclePolicy, r.job.seed).unwrap();
+        assert_eq!(r.outcome.as_ref().unwrap().trace_hash, here.trace_hash);
+    }
+}
+
+#[test]
+fn adapter_switches_to_a_module_named_like_upstream() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("stub.log");
+    let mut cfg = PoolConfig::new(PathBuf::from(EXE), 1);
+    cfg.module = EnvModule {
+        module: "vima_bench".into(),
+        py_path: vec![PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")],
+    };
+    cfg.env = vec![("VIMA_STUB_LOG".into(), log.to_string_lossy().into_owned())];
+    let jobs = make_jobs(&["rotate".to_string()], 2, 11, PolicyKind::Oracle);
+    let report = Pool::new(cfg).unwrap().run(jobs, |_| {}).expect("run");
+    for r in &report.records {
+        let o = r.outcome.as_ref().expect("outcome");
+        assert!(o.success && o.steps == 1, "{r:?}");
+    }
+    let log = std::fs::read_to_string(&log).unwrap();
+    let lines: Vec<&str> = log.lines().collect();
+    // make() got upstream's Level-1 kwargs from the module's own PARTITION_TO_SPECS
+    assert!(
+        lines[0].starts_with("make rotate {\"possible_dragged_obj\": [\"stub shape\"]}"),
+        "{log}"
+    );
+    let rest: Vec<&str> = lines[1..]
+        .iter()
+        .copied()
+        .filter(|l| !l.starts_with("close"))
+        .collect();
+    let step = "step ['pose0_position', 'pose0_rotation', 'pose1_position', 'pose1_rotation'] \
+                float32 skip_oracle False";
+    assert_eq!(
+        rest,
+        vec![
+            "seed 11",
+            "reset",
+            "oracle.act",
+            step,
+            "seed 12",
+            "reset",
+            "oracle.act",
+            step
+        ],
+        "{log}"
+    );
+}
+
+fn fault_run(kind: &str, timeout: Duration) {
+    let dir = tempfile::tempdir().unwrap();
+    let marker = dir.path().join("fault-fired");
+    let mut cfg = PoolConfig::new(PathBuf::from(EXE), 2);
+    cfg.timeout = timeout;
+    cfg.env = vec![(
+        "HARNESS_FAULT".into(),
+        format!("{kind}:{}", marker.display()),
+    )];
+    let tasks = vec!["rotate".to_string(), "visual_manipulation".to_string()];
+    let jobs = make_jobs(&tasks, 6, 20, PolicyKind::Oracle);
+    let mut seen = Vec::new();
+    let report = Pool::new(cfg)
+        .unwrap()
+        .run(jobs.clone(), |r| seen.push(r.job.id))
+        .expect("run");
+    assert!(marker.exists(), "the fault fired");
+    assert_eq!(report.restarts, 1, "{kind}: one worker replaced");
+    seen.sort();
+    assert_eq!(
+        seen,
+        (0..12).collect::<Vec<u64>>(),
+        "{kind}: every episode once"
+    );
+    assert_eq!(report.records.len(), 12);
+    let retried: Vec<_> = report.records.iter().filter(|r| r.attempts == 2).collect();
+    assert_eq!(retried.len(), 1, "{kind}: exactly one episode re-run");
+    for (r, j) in report.records.iter().zip(&jobs) {
+        assert_eq!(&r.job, j);
+        assert!(r.error.is_none(), "{r:?}");
+        assert!(r.outcome.as_ref().unwrap().success, "{r:?}");
+    }
+}
+
+#[test]
+fn crashed_worker_is_restarted_and_its_episode_counted_once() {
+    fault_run("crash", Duration::from_secs(120));
+}
+
+#[test]
+fn hung_worker_is_restarted_after_the_timeout() {
+    fault_run("hang", Duration::from_secs(8));
+}
+
+#[test]
+fn cli_rollout_prints_success_per_task_and_vima_is_not_wired() {
+    let out = Command::new(EXE)
+        .args([
+            "rollout",
+            "--tasks",
+            "rotate,follow_order",
+            "--episodes",
+            "3",
+            "--workers",
+            "2",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = String::from_utf8_lossy(&out.stdout);
+    assert!(s.contains("rotate") && s.contains("follow_order"), "{s}");
+    assert!(s.contains("3/3"), "{s}");
+    let out = Command::new(EXE)
+        .args([
+            "rollout", "--policy", "vima", "--model", "m.ckpt", "--tasks", "rotate",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not yet wired"));
+}
+
+#[test]
+fn env_rejects_float64_actions_like_gym_box() {
+    use pyo3::prelude::*;
+    vima_harness::env::python::init_python().unwrap();
+    Python::attach(|py| {
+        let code = c"
+import numpy as np, vima_sim
+env = vima_sim.make('rotate', seed=0)
+env.seed(0)
+env.reset()
+a = {'pose0_position': np.array([0.5, 0.0]), 'pose0_rotation': np.array([0, 0, 0, 1.0]),
+     'pose1_position': np.array([0.5, 0.1]), 'pose1_rotation': np.array([0, 0, 0, 1.0])}
+try:
+    env.step(a)
+    raised = False
+except AssertionError:
+    raised = True
+env.close()
+assert raised, 'float64 action accepted'
+";
+        py.run(code, None, None).expect("python check");
+    });
+}
