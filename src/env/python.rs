@@ -83,7 +83,40 @@ const READY_MARK: &str = ".harness-ready";
 /// Finds the venv, creating it with `python -m venv` and `pip install pybullet numpy` on first
 /// use. Returns its site-packages directory.
 pub fn ensure_venv() -> Result<PathBuf, EnvError> {
+    static LOCAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _local = LOCAL.lock().unwrap_or_else(|e| e.into_inner());
     let venv = venv_dir();
+    if !venv.join(READY_MARK).is_file() {
+        // Processes that start together (parallel tests, CI) must not build the venv twice:
+        // mkdir is atomic, the loser waits for the winner's ready mark.
+        let lock = venv.with_extension("lock");
+        if let Some(parent) = lock.parent() {
+            std::fs::create_dir_all(parent)?;
+        }
+        if std::fs::create_dir(&lock).is_err() {
+            let t0 = std::time::Instant::now();
+            while !venv.join(READY_MARK).is_file() {
+                if !lock.exists() {
+                    return ensure_venv_unlocked(&venv);
+                }
+                if t0.elapsed() > std::time::Duration::from_secs(900) {
+                    return Err(EnvError::Setup(format!(
+                        "timed out waiting for {} (remove it if stale)",
+                        lock.display()
+                    )));
+                }
+                std::thread::sleep(std::time::Duration::from_millis(200));
+            }
+            return site_packages(&venv);
+        }
+        let res = ensure_venv_unlocked(&venv);
+        let _ = std::fs::remove_dir(&lock);
+        res?;
+    }
+    site_packages(&venv)
+}
+
+fn ensure_venv_unlocked(venv: &Path) -> Result<PathBuf, EnvError> {
     if !venv.join(READY_MARK).is_file() {
         eprintln!(
             "harness: creating the Python venv {} (pip install {}) ...",
@@ -99,7 +132,7 @@ pub fn ensure_venv() -> Result<PathBuf, EnvError> {
             }
         };
         if !venv.join("bin/python").exists() {
-            run(Command::new(base_python()).arg("-m").arg("venv").arg(&venv))?;
+            run(Command::new(base_python()).arg("-m").arg("venv").arg(venv))?;
         }
         run(Command::new(venv.join("bin/python"))
             .args(["-m", "pip", "install", "--quiet"])
@@ -108,7 +141,7 @@ pub fn ensure_venv() -> Result<PathBuf, EnvError> {
         std::fs::write(venv.join(READY_MARK), "pybullet numpy\n")?;
         eprintln!("harness: venv ready");
     }
-    site_packages(&venv)
+    site_packages(venv)
 }
 
 fn site_packages(venv: &Path) -> Result<PathBuf, EnvError> {
@@ -241,11 +274,11 @@ fn shape_err(what: &str) -> impl Fn(PyErr) -> EnvError + '_ {
     move |e| EnvError::Shape(format!("{what}: {e}"))
 }
 
-/// Reads an (H, W, 3)-free CHW rgb image as a slice (no per-element conversion) and copies it.
+/// Reads a CHW uint8 rgb image through a slice view (one memcpy, no per-element conversion).
 fn read_rgb(a: &Bound<'_, PyAny>, what: &str) -> Result<Vec<u8>, EnvError> {
     let arr: PyReadonlyArray3<u8> = a
         .extract()
-        .map_err(|e| EnvError::Shape(format!("{what}: {}", PyErr::from(e))))?;
+        .map_err(|e| EnvError::Shape(format!("{what}: {e}")))?;
     if arr.shape() != [3, IMG_H, IMG_W] {
         return Err(EnvError::Shape(format!("{what}: shape {:?}", arr.shape())));
     }
@@ -258,7 +291,7 @@ fn read_rgb(a: &Bound<'_, PyAny>, what: &str) -> Result<Vec<u8>, EnvError> {
 fn read_segm(a: &Bound<'_, PyAny>, what: &str) -> Result<Vec<u8>, EnvError> {
     let arr: PyReadonlyArray2<u8> = a
         .extract()
-        .map_err(|e| EnvError::Shape(format!("{what}: {}", PyErr::from(e))))?;
+        .map_err(|e| EnvError::Shape(format!("{what}: {e}")))?;
     if arr.shape() != [IMG_H, IMG_W] {
         return Err(EnvError::Shape(format!("{what}: shape {:?}", arr.shape())));
     }
