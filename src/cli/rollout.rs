@@ -55,7 +55,10 @@ pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvErro
     // Fail before starting workers when the policy cannot run.
     make_policy(args.policy, args.model.as_deref())?;
     let tasks = parse_tasks(&args.tasks)?;
-    let jobs = make_jobs(&tasks, args.episodes, args.seed, args.policy);
+    let mut jobs = make_jobs(&tasks, args.episodes, args.seed, args.policy);
+    for j in &mut jobs {
+        j.model.clone_from(&args.model);
+    }
     let bar = ProgressBar::new(jobs.len() as u64);
     bar.set_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} episodes {elapsed} {msg}")

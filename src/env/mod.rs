@@ -154,7 +154,9 @@ pub trait EpisodeEnv: Oracle {
     fn step(&mut self, action: Option<&Action>, skip_oracle: bool) -> Result<StepResult, EnvError>;
 }
 
-/// What acts in an episode.
+/// What acts in an episode. `reset` starts an episode; `act` is called once per step with
+/// the newest observation, so a policy that conditions on the whole history (VIMA's
+/// evaluation loop re-runs the decoder over every past step) keeps that history itself.
 pub trait Policy {
     fn name(&self) -> &str;
     /// Steps past `oracle_max_steps` the episode gets (upstream evaluation: 2).

@@ -22,6 +22,9 @@ pub struct Job {
     pub task: String,
     pub seed: u64,
     pub policy: PolicyKind,
+    /// Model checkpoint for `PolicyKind::Vima`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<PathBuf>,
 }
 
 /// A worker's answer to a [`Job`].
@@ -118,7 +121,7 @@ pub fn serve(
                 env = None; // drop closes the previous env first
                 env = Some(PyEnv::new(module, &job.task, job.seed)?);
             }
-            let mut policy = make_policy(job.policy, None)?;
+            let mut policy = make_policy(job.policy, job.model.as_deref())?;
             let mut policy = FaultAfterFirstAct(policy.as_mut());
             run_episode(env.as_mut().expect("env made above"), &mut policy, job.seed)
         })();
@@ -198,6 +201,12 @@ impl Worker {
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit());
+        // One core per worker: BLAS/OpenMP thread pools would only oversubscribe the CPUs.
+        for k in ["OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"] {
+            if std::env::var_os(k).is_none() {
+                cmd.env(k, "1");
+            }
+        }
         for (k, v) in &cfg.env {
             cmd.env(k, v);
         }
@@ -464,6 +473,7 @@ pub fn make_jobs(tasks: &[String], episodes: u64, seed: u64, policy: PolicyKind)
                 task: t.clone(),
                 seed: seed + e,
                 policy,
+                model: None,
             });
         }
     }
@@ -511,6 +521,7 @@ mod tests {
             task: "rotate".into(),
             seed: 3,
             policy: PolicyKind::Oracle,
+            model: None,
         };
         let s = serde_json::to_string(&j).unwrap();
         assert!(!s.contains('\n'));

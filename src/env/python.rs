@@ -227,7 +227,10 @@ impl PyEnv {
             let path = py.import("sys")?.getattr("path")?;
             let path = path.cast::<PyList>()?;
             for p in &module.py_path {
-                path.insert(0, p.to_string_lossy().as_ref())?;
+                let p = p.to_string_lossy();
+                if !path.contains(p.as_ref())? {
+                    path.insert(0, p.as_ref())?;
+                }
             }
             let m = py.import(module.module.as_str())?;
             let kwargs = PyDict::new(py);

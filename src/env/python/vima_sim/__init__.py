@@ -36,8 +36,11 @@ used. Simplifications against upstream, each chosen to make a step cost millisec
 * Prompt images reuse one auxiliary client (reset per image) instead of a new client each.
 * rearrange_then_restore: a conflicting distractor is moved away by an oracle-only goal but has
   no oracle-only restore goal; the final distractor check uses the restore targets.
+* same_shape uses the intended tolerance (0.0875 m for a bowl base, else 0.125 m) in every
+  episode; upstream keeps 0.0875 after its first bowl episode.
 * The oracle picks at a uniformly drawn point of the object's top surface found with ray casts
-  (upstream: a pixel of the oracle heightmap) and places with the exact offset and yaw.
+  (upstream: a pixel of the oracle heightmap) and places with the exact offset and yaw. The
+  sweep oracle pushes the cube nearest the zone first, aimed so that it stops at the centre.
 * Reset failures raise ValueError like upstream; callers retry with seed + 1.
 """
 
