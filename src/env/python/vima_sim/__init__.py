@@ -25,7 +25,7 @@ used. Simplifications against upstream, each chosen to make a step cost millisec
 * Settling: physics steps until every movable object is slower than 5e-3 m/s, at most 400
   steps (upstream: about 1000).
 * Shapes are unions of boxes, cylinders and convex prisms with the outlines and real extents of
-  the benchmark's meshes (letters as strokes, ring as 12 segments, bowl as a floor and 16 wall
+  the benchmark's meshes (letters as strokes, ring as 12 segments, bowl as a floor and 14 wall
   panels). Collision uses the same parts, so a ring has its hole. The square's collision bars sit
   under its visual bars (upstream stacks them at the centre).
 * Textures are 64x64 images drawn with numpy (stripes, polka dots, swirls, paisleys,

@@ -362,7 +362,7 @@ def parts_3d(name, size, scale_z=1.0):
     if name == "bowl":
         hz = 0.069 / 2
         out.append(("cyl", 0.065, 0.003, (0, 0, -hz + 0.003)))
-        n, r = 16, 0.09
+        n, r = 14, 0.09  # pybullet shape arrays hold at most 16 parts: floor + 14 panels
         for i in range(n):
             a = 2 * math.pi * i / n
             out.append(("box", (0.01, r * math.tan(math.pi / n) * 1.1, hz),
