@@ -437,3 +437,45 @@ assert raised, 'float64 action accepted'
         py.run(code, None, None).expect("python check");
     });
 }
+
+#[test]
+fn idle_steps_neither_succeed_nor_fail() {
+    let module = EnvModule::default();
+    for task in LEVEL1_TASKS {
+        let mut env = PyEnv::new(&module, task, 0).expect("make");
+        for seed in 0..3 {
+            env.reset(seed).expect("reset");
+            let out = env.step(None, true).expect("step");
+            assert!(
+                !out.success && !out.done,
+                "{task} seed {seed}: idle step ended it"
+            );
+        }
+    }
+}
+
+#[test]
+fn cameras_project_like_the_spec() {
+    use pyo3::prelude::*;
+    vima_harness::env::python::init_python().unwrap();
+    // follow_order's pieces stand at known places; their mask centroids must land where the
+    // spec's pixel<->world formulas put them (top: 250.98 px/m; front: 177.8 and 251.4 px/m).
+    Python::attach(|py| {
+        let code = c"
+import numpy as np, vima_sim
+env = vima_sim.make('follow_order', seed=0)
+env.seed(0)
+obs = env.reset()
+for b in (5, 6, 7):
+    pos, _ = env.pose(b)
+    ys, xs = np.nonzero(obs['segm']['top'] == b)
+    assert abs(ys.mean() - ((pos[0] - 0.25) * 250.98 + 0.75)) < 1.5, ('top row', b)
+    assert abs(xs.mean() - (pos[1] * 250.98 + 127.5)) < 1.5, ('top col', b)
+    ys, xs = np.nonzero(obs['segm']['front'] == b)
+    assert abs(ys.mean() - (80 + 177.8 * (pos[0] - 0.5) - 177.8 * pos[2])) < 1.5, ('front row', b)
+    assert abs(xs.mean() - (128 + 251.4 * pos[1])) < 1.5, ('front col', b)
+env.close()
+";
+        py.run(code, None, None).expect("projection check");
+    });
+}
