@@ -122,5 +122,15 @@ pub fn run(args: &RolloutArgs) -> Result<(), EnvError> {
         "{}",
         format_summary(&summarize(&report.records), report.restarts)
     );
+    // Episodes that could not run make the whole run an error (exit 2), after the table.
+    if let Some(r) = report.records.iter().find(|r| r.error.is_some()) {
+        let n = report.records.iter().filter(|r| r.error.is_some()).count();
+        return Err(EnvError::Worker(format!(
+            "{n} episode(s) failed to run; first: {} seed {}: {}",
+            r.job.task,
+            r.job.seed,
+            r.error.as_deref().unwrap_or_default()
+        )));
+    }
     Ok(())
 }
