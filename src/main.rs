@@ -22,16 +22,22 @@ enum Command {
     Rollout(rollout::RolloutArgs),
     /// Benchmarks.
     #[command(subcommand)]
-    Bench(bench_env::BenchCommand),
+    Bench(BenchCommand),
     /// Episode worker started by the rollout pool (line-delimited JSON on stdin/stdout).
     #[command(hide = true)]
     Worker(worker::WorkerArgs),
 }
 
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Env throughput with the oracle policy, per task, for each worker count.
+    Env(bench_env::BenchEnvArgs),
+}
+
 fn run() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Rollout(a) => rollout::run(&a)?,
-        Command::Bench(c) => bench_env::run(&c)?,
+        Command::Bench(BenchCommand::Env(a)) => bench_env::run(&a)?,
         Command::Worker(a) => worker::run(&a)?,
     }
     Ok(())

@@ -7,12 +7,6 @@ use super::EnvModuleArgs;
 use crate::env::pool::{make_jobs, Pool};
 use crate::env::{parse_tasks, EnvError, PolicyKind};
 
-#[derive(Debug, Clone, clap::Subcommand)]
-pub enum BenchCommand {
-    /// Env throughput with the oracle policy.
-    Env(BenchEnvArgs),
-}
-
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchEnvArgs {
     /// Episodes per task and worker count.
@@ -116,12 +110,8 @@ pub fn format_rows(rows: &[BenchRow]) -> String {
     s
 }
 
-pub fn run(cmd: &BenchCommand) -> Result<(), EnvError> {
-    match cmd {
-        BenchCommand::Env(args) => {
-            let rows = measure(args)?;
-            print!("{}", format_rows(&rows));
-            Ok(())
-        }
-    }
+pub fn run(args: &BenchEnvArgs) -> Result<(), EnvError> {
+    let rows = measure(args)?;
+    print!("{}", format_rows(&rows));
+    Ok(())
 }
