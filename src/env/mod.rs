@@ -196,10 +196,28 @@ impl Policy for OraclePolicy {
     fn act(
         &mut self,
         _obs: &Observation,
-        _meta: &MetaInfo,
+        meta: &MetaInfo,
         oracle: &mut dyn Oracle,
     ) -> Result<Option<Action>, EnvError> {
-        oracle.oracle_action()
+        // Upstream's scripts clip oracle actions into the action space before stepping.
+        Ok(oracle.oracle_action()?.map(|a| a.clipped(meta)))
+    }
+}
+
+impl Action {
+    /// Positions clamped into `action_bounds`, rotations into [-1, 1].
+    pub fn clipped(mut self, meta: &MetaInfo) -> Self {
+        for p in [&mut self.pose0_position, &mut self.pose1_position] {
+            for (i, v) in p.iter_mut().enumerate() {
+                *v = v.clamp(meta.action_low[i], meta.action_high[i]);
+            }
+        }
+        for r in [&mut self.pose0_rotation, &mut self.pose1_rotation] {
+            for v in r.iter_mut() {
+                *v = v.clamp(-1.0, 1.0);
+            }
+        }
+        self
     }
 }
 
@@ -357,6 +375,28 @@ mod tests {
             vec!["rotate", "twist"]
         );
         assert!(parse_tasks(" ").is_err());
+    }
+
+    #[test]
+    fn actions_clip_into_the_bounds() {
+        let meta = MetaInfo {
+            end_effector_type: "suction".into(),
+            n_objects: 0,
+            action_low: [0.25, -0.5],
+            action_high: [0.75, 0.5],
+            obj_id_to_info: BTreeMap::new(),
+            seed: None,
+        };
+        let a = Action {
+            pose0_position: [0.1, 0.7],
+            pose0_rotation: [0.0, 0.0, 0.0, 1.0],
+            pose1_position: [0.5, -0.9],
+            pose1_rotation: [0.0, 0.0, -1.5, 1.2],
+        }
+        .clipped(&meta);
+        assert_eq!(a.pose0_position, [0.25, 0.5]);
+        assert_eq!(a.pose1_position, [0.5, -0.5]);
+        assert_eq!(a.pose1_rotation, [0.0, 0.0, -1.0, 1.0]);
     }
 
     #[test]
