@@ -38,7 +38,7 @@ pub struct BenchRow {
 
 pub fn measure(args: &BenchEnvArgs) -> Result<Vec<BenchRow>, EnvError> {
     let tasks = parse_tasks(&args.tasks)?;
-    let mut rows = Vec::new();
+    let mut pools = Vec::new();
     for w in args
         .workers
         .split(',')
@@ -57,7 +57,12 @@ pub fn measure(args: &BenchEnvArgs) -> Result<Vec<BenchRow>, EnvError> {
             PolicyKind::Oracle,
         );
         pool.run(warm, |_| {})?;
-        for t in &tasks {
+        pools.push((w, pool));
+    }
+    // Worker counts alternate within each task, so that both see the same machine load.
+    let mut rows = Vec::new();
+    for t in &tasks {
+        for (w, pool) in &mut pools {
             let jobs = make_jobs(
                 std::slice::from_ref(t),
                 args.episodes,
@@ -76,7 +81,7 @@ pub fn measure(args: &BenchEnvArgs) -> Result<Vec<BenchRow>, EnvError> {
             let steps: u32 = outs.iter().map(|o| o.steps).sum();
             rows.push(BenchRow {
                 task: t.clone(),
-                workers: w,
+                workers: *w,
                 episodes: report.records.len(),
                 episodes_per_s: report.records.len() as f64 / wall,
                 reset_s: outs.iter().map(|o| o.reset_s).sum::<f64>() / n,
