@@ -2,12 +2,18 @@
 //! parses and maps the outcome to the exit-code contract.
 
 pub mod attack;
+pub mod bench_env;
 pub mod bench_model;
 pub mod check_args;
 pub mod forward;
 pub mod model_cmds;
+pub mod rollout;
+pub mod worker;
 
 use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+use crate::env::python::{EnvModule, BUILTIN_MODULE};
 
 /// Exit codes: 0 pass, 1 a robustness gate failed, 2 error.
 pub const EXIT_OK: u8 = 0;
@@ -18,6 +24,8 @@ pub const EXIT_ERROR: u8 = 2;
 pub enum CliError {
     #[error(transparent)]
     Model(#[from] crate::model::ModelError),
+    #[error(transparent)]
+    Env(#[from] crate::env::EnvError),
     #[error("{path}: {source}")]
     Io {
         path: std::path::PathBuf,
@@ -43,6 +51,8 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Roll a policy out on VIMA-Bench tasks and print success per task.
+    Rollout(rollout::RolloutArgs),
     /// Run the policy on named input tensors and write every output (parity with PyTorch).
     Forward(forward::ForwardArgs),
     /// Convert a released Lightning .ckpt into .safetensors (cfg in the metadata).
@@ -54,6 +64,9 @@ pub enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Episode worker started by the rollout pool (line-delimited JSON on stdin/stdout).
+    #[command(hide = true)]
+    Worker(worker::WorkerArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -62,16 +75,49 @@ pub enum BenchCommand {
     Model(bench_model::BenchModelArgs),
     /// One GCG step on random weights with upstream shapes: gradient, filtering, scoring.
     Gcg(bench_model::BenchGcgArgs),
+    /// Env throughput with the oracle policy, per task, for each worker count.
+    Env(bench_env::BenchEnvArgs),
 }
 
 /// Run a parsed command; returns the process exit code.
 pub fn run(cli: Cli) -> CliResult<u8> {
     match cli.command {
+        Command::Rollout(a) => rollout::run(&a).map(|_| EXIT_OK).map_err(Into::into),
         Command::Forward(a) => forward::run(&a),
         Command::Convert(a) => model_cmds::convert(&a),
         Command::Inspect(a) => model_cmds::inspect(&a),
         Command::Attack(a) => attack::run(&a),
         Command::Bench(BenchCommand::Model(a)) => bench_model::run(&a),
         Command::Bench(BenchCommand::Gcg(a)) => bench_model::run_gcg(&a),
+        Command::Bench(BenchCommand::Env(a)) => {
+            bench_env::run(&a).map(|_| EXIT_OK).map_err(Into::into)
+        }
+        Command::Worker(a) => worker::run(&a).map(|_| EXIT_OK).map_err(Into::into),
     }
+}
+
+/// Which Python module provides the benchmark.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EnvModuleArgs {
+    /// Python module with the VIMA-Bench `make` API: the built-in `vima_sim`, or `vima_bench`
+    /// when upstream is installed in the venv.
+    #[arg(long, default_value = BUILTIN_MODULE)]
+    pub env_module: String,
+    /// Extra directories put in front of the module search path (repeatable).
+    #[arg(long)]
+    pub py_path: Vec<PathBuf>,
+}
+
+impl EnvModuleArgs {
+    pub fn module(&self) -> EnvModule {
+        EnvModule {
+            module: self.env_module.clone(),
+            py_path: self.py_path.clone(),
+        }
+    }
+}
+
+/// The binary the pool starts as workers: this one.
+pub fn worker_exe() -> Result<PathBuf, crate::env::EnvError> {
+    Ok(std::env::current_exe()?)
 }

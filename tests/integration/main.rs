@@ -2,6 +2,7 @@
 
 mod attack;
 mod checkpoint;
+mod env;
 mod golden;
 mod prompt;
 mod report;
