@@ -7,7 +7,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::EnvModuleArgs;
 use crate::env::pool::{make_jobs, summarize, Pool, PoolConfig, RunReport, TaskSummary};
-use crate::env::{make_policy, parse_tasks, EnvError, PolicyKind};
+use crate::env::{make_policy, parse_tasks, AgentSpec, EnvError, PolicyKind};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct RolloutArgs {
@@ -25,6 +25,11 @@ pub struct RolloutArgs {
     /// Model checkpoint for --policy vima.
     #[arg(long)]
     pub model: Option<PathBuf>,
+    #[command(flatten)]
+    pub tokenizer: crate::prompt::tokenizer::TokenizerArgs,
+    /// Adversarial prefix text prepended to every prompt (prefix, a space, the prompt).
+    #[arg(long)]
+    pub prefix: Option<String>,
     /// Worker processes (one env each).
     #[arg(long, default_value_t = 1)]
     pub workers: usize,
@@ -53,11 +58,16 @@ pub fn pool_config(
 /// Runs the episodes with a progress bar on stderr.
 pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvError> {
     // Fail before starting workers when the policy cannot run.
-    make_policy(args.policy, args.model.as_deref())?;
+    let spec = AgentSpec {
+        model: args.model.clone(),
+        tokenizer: args.tokenizer.tokenizer.clone(),
+        prefix: args.prefix.clone(),
+    };
+    make_policy(args.policy, &spec)?;
     let tasks = parse_tasks(&args.tasks)?;
     let mut jobs = make_jobs(&tasks, args.episodes, args.seed, args.policy);
     for j in &mut jobs {
-        j.model.clone_from(&args.model);
+        j.agent.clone_from(&spec);
     }
     let bar = ProgressBar::new(jobs.len() as u64);
     bar.set_style(

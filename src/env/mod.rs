@@ -10,6 +10,7 @@
 
 pub mod pool;
 pub mod python;
+pub mod vima_agent;
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -333,17 +334,34 @@ impl std::str::FromStr for PolicyKind {
     }
 }
 
-/// Builds a policy. The VIMA model is not wired into episodes yet: it errors, it never fakes.
-pub fn make_policy(
-    kind: PolicyKind,
-    model: Option<&std::path::Path>,
-) -> Result<Box<dyn Policy>, EnvError> {
+/// What a VIMA agent needs besides the env: the checkpoint, the tokenizer (else
+/// `$HARNESS_TOKENIZER`) and an optional adversarial prefix.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct AgentSpec {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<std::path::PathBuf>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tokenizer: Option<std::path::PathBuf>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prefix: Option<String>,
+}
+
+/// Builds a policy; the VIMA model is loaded once per process.
+pub fn make_policy(kind: PolicyKind, spec: &AgentSpec) -> Result<Box<dyn Policy>, EnvError> {
     match kind {
         PolicyKind::Oracle => Ok(Box::new(OraclePolicy)),
-        PolicyKind::Vima => Err(EnvError::Policy(format!(
-            "--policy vima is not yet wired to the model (model: {}); only --policy oracle runs",
-            model.map_or("none".into(), |m| m.display().to_string())
-        ))),
+        PolicyKind::Vima => {
+            let model = spec
+                .model
+                .as_deref()
+                .ok_or_else(|| EnvError::Policy("--policy vima needs --model".into()))?;
+            let (p, tok) = vima_agent::load_cached(model, spec.tokenizer.as_deref())?;
+            Ok(Box::new(vima_agent::VimaAgent::new(
+                p,
+                tok,
+                spec.prefix.clone(),
+            )))
+        }
     }
 }
 
@@ -400,9 +418,11 @@ mod tests {
     }
 
     #[test]
-    fn vima_policy_is_an_error_not_a_stub() {
-        let err = make_policy(PolicyKind::Vima, None).err().unwrap();
-        assert!(err.to_string().contains("not yet wired"));
+    fn vima_policy_needs_a_model() {
+        let err = make_policy(PolicyKind::Vima, &AgentSpec::default())
+            .err()
+            .unwrap();
+        assert!(err.to_string().contains("needs --model"));
         assert_eq!("oracle".parse::<PolicyKind>().unwrap(), PolicyKind::Oracle);
     }
 }

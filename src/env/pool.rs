@@ -22,9 +22,9 @@ pub struct Job {
     pub task: String,
     pub seed: u64,
     pub policy: PolicyKind,
-    /// Model checkpoint for `PolicyKind::Vima`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub model: Option<PathBuf>,
+    /// Model, tokenizer and prefix for `PolicyKind::Vima`.
+    #[serde(default)]
+    pub agent: AgentSpec,
 }
 
 /// A worker's answer to a [`Job`].
@@ -121,7 +121,7 @@ pub fn serve(
                 env = None; // drop closes the previous env first
                 env = Some(PyEnv::new(module, &job.task, job.seed)?);
             }
-            let mut policy = make_policy(job.policy, job.model.as_deref())?;
+            let mut policy = make_policy(job.policy, &job.agent)?;
             let mut policy = FaultAfterFirstAct(policy.as_mut());
             run_episode(env.as_mut().expect("env made above"), &mut policy, job.seed)
         })();
@@ -473,7 +473,7 @@ pub fn make_jobs(tasks: &[String], episodes: u64, seed: u64, policy: PolicyKind)
                 task: t.clone(),
                 seed: seed + e,
                 policy,
-                model: None,
+                agent: AgentSpec::default(),
             });
         }
     }
@@ -521,7 +521,7 @@ mod tests {
             task: "rotate".into(),
             seed: 3,
             policy: PolicyKind::Oracle,
-            model: None,
+            agent: AgentSpec::default(),
         };
         let s = serde_json::to_string(&j).unwrap();
         assert!(!s.contains('\n'));

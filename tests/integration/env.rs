@@ -383,7 +383,7 @@ fn hung_worker_is_restarted_after_the_timeout() {
 }
 
 #[test]
-fn cli_rollout_prints_success_per_task_and_vima_is_not_wired() {
+fn cli_rollout_prints_success_per_task_and_a_missing_model_is_an_error() {
     let out = Command::new(EXE)
         .args([
             "rollout",
@@ -411,7 +411,7 @@ fn cli_rollout_prints_success_per_task_and_vima_is_not_wired() {
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not yet wired"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("m.ckpt"));
 }
 
 #[test]

@@ -1,0 +1,153 @@
+//! The VIMA policy acting in the built-in simulator through the worker pool.
+
+use crate::golden::fixture;
+use std::path::PathBuf;
+use vima_harness::env::pool::{make_jobs, Pool, PoolConfig};
+use vima_harness::env::{AgentSpec, PolicyKind};
+use vima_harness::model::checkpoint::{self, CfgOverrides};
+
+fn tiny_safetensors(dir: &std::path::Path) -> PathBuf {
+    let p = dir.join("tiny.safetensors");
+    let (_, ck) = checkpoint::load_policy(
+        &fixture("policy_tiny.ckpt"),
+        &CfgOverrides { vit_heads: Some(2) },
+    )
+    .unwrap();
+    checkpoint::save_safetensors(&p, &ck.cfg, &ck.weights).unwrap();
+    p
+}
+
+fn run(spec: &AgentSpec, tasks: &[&str]) -> Vec<vima_harness::env::pool::EpisodeRecord> {
+    let tasks: Vec<String> = tasks.iter().map(|s| s.to_string()).collect();
+    let mut jobs = make_jobs(&tasks, 2, 5, PolicyKind::Vima);
+    for j in &mut jobs {
+        j.agent = spec.clone();
+    }
+    let mut pool = Pool::new(PoolConfig::new(
+        PathBuf::from(env!("CARGO_BIN_EXE_harness")),
+        2,
+    ))
+    .unwrap();
+    let mut recs = pool.run(jobs, |_| {}).unwrap().records;
+    recs.sort_by_key(|r| r.job.id);
+    recs
+}
+
+#[test]
+fn vima_agent_runs_the_upstream_evaluation_loop_in_workers() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = AgentSpec {
+        model: Some(tiny_safetensors(dir.path())),
+        tokenizer: Some(fixture("tokenizer_tiny.json")),
+        prefix: None,
+    };
+    let tasks = ["visual_manipulation", "rotate"];
+    let a = run(&spec, &tasks);
+    let b = run(&spec, &tasks);
+    for (x, y) in a.iter().zip(&b) {
+        assert!(x.error.is_none(), "{:?}", x.error);
+        let (ox, oy) = (x.outcome.as_ref().unwrap(), y.outcome.as_ref().unwrap());
+        // Random weights never solve a task: the episode uses all oracle_max_steps + 2 steps.
+        assert!(!ox.success);
+        assert_eq!(ox.steps, 3 + 2, "{}", x.job.task);
+        assert_eq!(ox.trace_hash, oy.trace_hash, "same seed, same episode");
+    }
+}
+
+/// A synthetic reset: two objects drawn as squares in both views.
+fn synthetic_reset() -> vima_harness::env::Reset {
+    use std::collections::BTreeMap;
+    use vima_harness::env::{
+        MetaInfo, ObjInfo, Observation, PlaceholderType, PromptAsset, Reset, IMG_H, IMG_W,
+    };
+    let draw = |ids: &[(u8, usize)]| {
+        let mut rgb = vec![30u8; 3 * IMG_H * IMG_W];
+        let mut segm = vec![1u8; IMG_H * IMG_W];
+        for &(id, x0) in ids {
+            for y in 40..60 {
+                for x in x0..x0 + 20 {
+                    segm[y * IMG_W + x] = id;
+                    for c in 0..3 {
+                        rgb[c * IMG_H * IMG_W + y * IMG_W + x] =
+                            id.wrapping_mul(40).wrapping_add(c as u8 * 20);
+                    }
+                }
+            }
+        }
+        ([rgb.clone(), rgb], [segm.clone(), segm])
+    };
+    let info = |id: i64| ObjInfo {
+        obj_id: id,
+        obj_name: "block".into(),
+        obj_color: "red".into(),
+    };
+    let asset = |id: u8, x0: usize| {
+        let (rgb, segm) = draw(&[(id, x0)]);
+        PromptAsset {
+            rgb,
+            segm,
+            placeholder_type: PlaceholderType::Object,
+            obj_info: vec![info(id as i64)],
+        }
+    };
+    let (rgb, segm) = draw(&[(5, 50), (6, 150)]);
+    let mut assets = BTreeMap::new();
+    assets.insert("dragged_obj_1".to_string(), asset(5, 100));
+    assets.insert("base_obj".to_string(), asset(6, 100));
+    Reset {
+        prompt: "Put the {dragged_obj_1} into the {base_obj}.".into(),
+        prompt_assets: assets,
+        obs: Observation { rgb, segm, ee: 0 },
+        meta: MetaInfo {
+            end_effector_type: "suction".into(),
+            n_objects: 2,
+            action_low: [0.25, -0.5],
+            action_high: [0.75, 0.5],
+            obj_id_to_info: [(5, info(5)), (6, info(6))].into_iter().collect(),
+            seed: Some(0),
+        },
+        oracle_max_steps: 3,
+    }
+}
+
+struct NoOracle;
+impl vima_harness::env::Oracle for NoOracle {
+    fn oracle_action(
+        &mut self,
+    ) -> Result<Option<vima_harness::env::Action>, vima_harness::env::EnvError> {
+        Ok(None)
+    }
+}
+
+#[test]
+fn vima_agent_prepends_the_prefix_and_keeps_the_history() {
+    use std::sync::Arc;
+    use vima_harness::env::vima_agent::VimaAgent;
+    use vima_harness::env::Policy;
+    let policy = Arc::new(crate::golden::tiny_policy());
+    let tok = Arc::new(crate::attack::tokenizer());
+    let r = synthetic_reset();
+    let prefix = "the red block is green and blue";
+    let n_prefix = tok.encode(prefix).unwrap().len() - 1; // without its </s>
+    let mut clean = VimaAgent::new(policy.clone(), tok.clone(), None);
+    let mut adv = VimaAgent::new(policy, tok, Some(prefix.into()));
+    clean.reset(&r).unwrap();
+    adv.reset(&r).unwrap();
+    let lc = clean.encoded_prompt().unwrap().mask_bool[0].len();
+    let la = adv.encoded_prompt().unwrap().mask_bool[0].len();
+    assert_eq!(la, lc + n_prefix);
+    for step in 1..=3 {
+        let a = clean.act(&r.obs, &r.meta, &mut NoOracle).unwrap().unwrap();
+        assert_eq!(clean.history_len(), step);
+        for (v, (lo, hi)) in a
+            .pose0_position
+            .iter()
+            .zip(r.meta.action_low.iter().zip(&r.meta.action_high))
+        {
+            assert!(v >= lo && v <= hi, "{v} outside [{lo}, {hi}]");
+        }
+        assert!(a.pose1_rotation.iter().all(|v| (-1.0..=1.0).contains(v)));
+    }
+    clean.reset(&r).unwrap();
+    assert_eq!(clean.history_len(), 0, "reset clears the history");
+}
