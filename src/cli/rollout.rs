@@ -30,6 +30,10 @@ pub struct RolloutArgs {
     /// Adversarial prefix text prepended to every prompt (prefix, a space, the prompt).
     #[arg(long)]
     pub prefix: Option<String>,
+    /// Record every episode as a demo file (`TASK-SEED.demo.safetensors`) in this directory,
+    /// for `harness attack --demos`.
+    #[arg(long, value_name = "DIR")]
+    pub record_demos: Option<PathBuf>,
     /// Worker processes (one env each).
     #[arg(long, default_value_t = 1)]
     pub workers: usize,
@@ -68,6 +72,7 @@ pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvErro
     let mut jobs = make_jobs(&tasks, args.episodes, args.seed, args.policy);
     for j in &mut jobs {
         j.agent.clone_from(&spec);
+        j.demo_dir.clone_from(&args.record_demos);
     }
     let bar = ProgressBar::new(jobs.len() as u64);
     bar.set_style(

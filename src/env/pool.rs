@@ -25,6 +25,14 @@ pub struct Job {
     /// Model, tokenizer and prefix for `PolicyKind::Vima`.
     #[serde(default)]
     pub agent: AgentSpec,
+    /// Record the episode as a demo file in this directory (`{task}-{seed}.demo.safetensors`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub demo_dir: Option<PathBuf>,
+}
+
+/// The demo file a job records.
+pub fn demo_path(dir: &std::path::Path, task: &str, seed: u64) -> PathBuf {
+    dir.join(format!("{task}-{seed}.demo.safetensors"))
 }
 
 /// A worker's answer to a [`Job`].
@@ -123,7 +131,18 @@ pub fn serve(
             }
             let mut policy = make_policy(job.policy, &job.agent)?;
             let mut policy = FaultAfterFirstAct(policy.as_mut());
-            run_episode(env.as_mut().expect("env made above"), &mut policy, job.seed)
+            let Some(dir) = &job.demo_dir else {
+                return run_episode(env.as_mut().expect("env made above"), &mut policy, job.seed);
+            };
+            let mut rec = super::vima_agent::DemoRecorder::new(&mut policy, &job.task);
+            let o = run_episode(env.as_mut().expect("env made above"), &mut rec, job.seed)?;
+            let demo = rec.demo(o.reset_seed, o.success).ok_or_else(|| {
+                EnvError::Policy("the episode took no action: nothing to record".into())
+            })?;
+            std::fs::create_dir_all(dir)?;
+            demo.save(&demo_path(dir, &job.task, job.seed))
+                .map_err(|e| EnvError::Policy(e.to_string()))?;
+            Ok(o)
         })();
         let reply = match result {
             Ok(o) => Reply {
@@ -474,6 +493,7 @@ pub fn make_jobs(tasks: &[String], episodes: u64, seed: u64, policy: PolicyKind)
                 seed: seed + e,
                 policy,
                 agent: AgentSpec::default(),
+                demo_dir: None,
             });
         }
     }
@@ -522,6 +542,7 @@ mod tests {
             seed: 3,
             policy: PolicyKind::Oracle,
             agent: AgentSpec::default(),
+            demo_dir: None,
         };
         let s = serde_json::to_string(&j).unwrap();
         assert!(!s.contains('\n'));

@@ -243,3 +243,101 @@ impl Policy for VimaAgent {
         Ok(Some(undiscretize(&a, meta, &p.bins())))
     }
 }
+
+/// Upstream's bin counts (x 50, y 100, rotations 50), for discretising oracle demos.
+pub fn upstream_bins() -> Vec<Vec<usize>> {
+    vec![vec![50, 100], vec![50; 4], vec![50, 100], vec![50; 4]]
+}
+
+/// Wraps a policy and records the episode as a [`Demo`](crate::attack::demo::Demo): the
+/// prompt, its images, every observation it acted on and the actions (as bins).
+pub struct DemoRecorder<'a> {
+    pub inner: &'a mut dyn Policy,
+    task: String,
+    source: String,
+    reset: Option<(String, std::collections::BTreeMap<String, Objects>)>,
+    obs: Vec<Objects>,
+    ee: Vec<u32>,
+    actions: Vec<DiscreteAction>,
+}
+
+impl<'a> DemoRecorder<'a> {
+    pub fn new(inner: &'a mut dyn Policy, task: &str) -> Self {
+        let source = inner.name().to_string();
+        Self {
+            inner,
+            task: task.to_string(),
+            source,
+            reset: None,
+            obs: Vec::new(),
+            ee: Vec::new(),
+            actions: Vec::new(),
+        }
+    }
+
+    /// The demo of the episode just run (`None` before a reset or without actions).
+    pub fn demo(&self, seed: u64, success: bool) -> Option<crate::attack::demo::Demo> {
+        let (prompt, images) = self.reset.clone()?;
+        if self.actions.is_empty() {
+            return None;
+        }
+        Some(crate::attack::demo::Demo {
+            meta: crate::attack::demo::DemoMeta {
+                task: self.task.clone(),
+                seed,
+                prompt,
+                ee: self.ee.clone(),
+                actions: self.actions.clone(),
+                success,
+                source: self.source.clone(),
+            },
+            prompt_images: images,
+            obs: self.obs.clone(),
+        })
+    }
+}
+
+impl Policy for DemoRecorder<'_> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn bonus_steps(&self) -> u32 {
+        self.inner.bonus_steps()
+    }
+    fn is_oracle(&self) -> bool {
+        self.inner.is_oracle()
+    }
+    fn reset(&mut self, r: &Reset) -> Result<(), EnvError> {
+        let assets = prompt_assets(&r.prompt_assets)?;
+        let mut images = std::collections::BTreeMap::new();
+        for (name, a) in &assets {
+            let ids: Vec<i64> = match a.placeholder_type {
+                PlaceholderType::Object => a.obj_ids.iter().take(1).copied().collect(),
+                PlaceholderType::Scene => a.obj_ids.clone(),
+            };
+            images.insert(
+                format!("{{{name}}}"),
+                assembly::image_objects(&a.rgb, &a.segm, &ids).map_err(perr)?,
+            );
+        }
+        self.reset = Some((r.prompt.clone(), images));
+        self.obs.clear();
+        self.ee.clear();
+        self.actions.clear();
+        self.inner.reset(r)
+    }
+    fn act(
+        &mut self,
+        obs: &Observation,
+        meta: &MetaInfo,
+        oracle: &mut dyn Oracle,
+    ) -> Result<Option<Action>, EnvError> {
+        let a = self.inner.act(obs, meta, oracle)?;
+        if let Some(act) = &a {
+            self.obs.push(observation_objects(obs, meta)?);
+            self.ee.push(obs.ee as u32);
+            self.actions.push(discretize(act, meta, &upstream_bins()));
+        }
+        Ok(a)
+    }
+}

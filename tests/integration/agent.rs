@@ -151,3 +151,78 @@ fn vima_agent_prepends_the_prefix_and_keeps_the_history() {
     clean.reset(&r).unwrap();
     assert_eq!(clean.history_len(), 0, "reset clears the history");
 }
+
+#[test]
+fn oracle_episodes_record_demos_that_attacks_optimise_against() {
+    use vima_harness::attack::demo::Demo;
+    use vima_harness::env::pool::demo_path;
+    let dir = tempfile::tempdir().unwrap();
+    let demos = dir.path().join("demos");
+    let mut jobs = make_jobs(
+        &["visual_manipulation".to_string()],
+        1,
+        42,
+        PolicyKind::Oracle,
+    );
+    jobs[0].demo_dir = Some(demos.clone());
+    let mut pool = Pool::new(PoolConfig::new(
+        PathBuf::from(env!("CARGO_BIN_EXE_harness")),
+        1,
+    ))
+    .unwrap();
+    let rec = pool.run(jobs, |_| {}).unwrap().records.remove(0);
+    assert!(rec.outcome.as_ref().unwrap().success, "{:?}", rec.error);
+    let path = demo_path(&demos, "visual_manipulation", 42);
+    let d = Demo::load(&path).unwrap();
+    assert_eq!(d.meta.task, "visual_manipulation");
+    assert!(d.meta.success);
+    assert_eq!(d.meta.source, "oracle");
+    assert_eq!(
+        d.meta.prompt,
+        "Put the {dragged_obj_1} into the {base_obj}."
+    );
+    assert_eq!(d.meta.actions.len(), d.obs.len());
+    assert_eq!(
+        d.meta.actions.len(),
+        1,
+        "the visual_manipulation oracle takes one step"
+    );
+    let keys: Vec<&String> = d.prompt_images.keys().collect();
+    assert_eq!(keys, ["{base_obj}", "{dragged_obj_1}"]);
+    // Three objects in the scene, one slot each per view.
+    assert_eq!(d.obs[0].views[0].len(), 3);
+
+    let out = dir.path().join("vm.toml");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_harness"))
+        .args([
+            "attack",
+            "--model",
+            fixture("policy_tiny.ckpt").to_str().unwrap(),
+            "--vit-heads",
+            "2",
+        ])
+        .args([
+            "--demos",
+            path.to_str().unwrap(),
+            "--tokens",
+            "5",
+            "--steps",
+            "2",
+            "--batch",
+            "8",
+            "--topk",
+            "16",
+        ])
+        .args([
+            "--tokenizer",
+            fixture("tokenizer_tiny.json").to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let f = vima_harness::attack::frozen::FrozenAttack::load(&out).unwrap();
+    assert_eq!(f.demos[0].task, "visual_manipulation");
+    assert_eq!(f.token_ids.unwrap().len(), 5);
+}
