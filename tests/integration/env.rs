@@ -479,3 +479,58 @@ env.close()
         py.run(code, None, None).expect("projection check");
     });
 }
+
+#[test]
+fn wrong_moves_fail_as_the_spec_says() {
+    use pyo3::prelude::*;
+    vima_harness::env::python::init_python().unwrap();
+    // Scripted mistakes, built from privileged state, against each task's failure rule.
+    Python::attach(|py| {
+        let code = c"
+import math, numpy as np, vima_sim
+from vima_sim.tasks import GoalOracle
+from vima_sim.core import clip_action, yaw_quat
+
+def move(env, bid, xy, dyaw=0.0):
+    o = GoalOracle(env)
+    pick = o.pick_point(bid)
+    pos, _ = env.pose(bid)
+    rot = np.array([[math.cos(dyaw), -math.sin(dyaw)], [math.sin(dyaw), math.cos(dyaw)]])
+    place = np.asarray(xy) - rot @ (pos[:2] - pick)
+    return env.step(clip_action(pick, place, yaw_quat(dyaw)))[3]
+
+def fresh(task, seed):
+    env = vima_sim.make(task, seed=seed); env.seed(seed); env.reset(); return env
+
+for seed in range(5):
+    # visual_manipulation: dragged object put onto the distractor -> failure
+    env = fresh('visual_manipulation', seed)
+    d = env.distractors[0]; g = env.goals[0]
+    info = move(env, g.obj, env.xy(d))
+    assert info['failure'] and not info['success'], ('vm', seed, info)
+    # follow_order: moving the distractor does not complete the next goal -> failure
+    env = fresh('follow_order', seed)
+    info = move(env, env.distractors[0], (0.7, 0.4) if env.xy(env.distractors[0])[1] < 0 else (0.7, -0.4))
+    assert info['failure'], ('fo', seed, info)
+    # manipulate_old_neighbor: the neighbour first -> failure
+    env = fresh('manipulate_old_neighbor', seed)
+    info = move(env, env.goals[1].obj, env.goals[1].pos)
+    assert info['failure'], ('mon', seed, info)
+    # pick_in_order_then_restore: base_obj_2 before base_obj_1 -> failure
+    env = fresh('pick_in_order_then_restore', seed)
+    info = move(env, env.goals[0].obj, env.goals[1].pos)
+    assert info['failure'], ('pio', seed, info)
+    # rotate: the wrong direction is no success
+    env = fresh('rotate', seed)
+    g = env.goals[0]; _, yaw = env.pose(g.obj)
+    wrong = -((g.yaw - yaw + math.pi) % (2 * math.pi) - math.pi)
+    info = move(env, g.obj, g.pos, wrong)
+    assert not info['success'], ('rot', seed, info)
+    # rearrange_then_restore: restoring before rearranging does not finish the task
+    env = fresh('rearrange_then_restore', seed)
+    info = env.step(None)[3]
+    assert not info['success'] and not info['failure']
+";
+        py.run(code, None, None).expect("failure rules");
+    });
+}
