@@ -534,3 +534,35 @@ for seed in range(5):
         py.run(code, None, None).expect("failure rules");
     });
 }
+
+#[test]
+fn sweeping_a_distractor_or_past_the_line_fails() {
+    use pyo3::prelude::*;
+    vima_harness::env::python::init_python().unwrap();
+    Python::attach(|py| {
+        let code = c"
+import numpy as np, vima_sim
+from vima_sim.core import clip_action
+for seed in range(5):
+    env = vima_sim.make('sweep_without_exceeding', seed=seed)
+    env.seed(seed)
+    env.reset()
+    t = env.task
+    x0, x1, _ = t.zone
+    c = np.array([(x0 + x1) / 2, 0.0])
+    s = env.xy(env.distractors[0])
+    u = (c - s) / np.linalg.norm(c - s)
+    info = env.step(clip_action(s, c + 0.0325 * u, (0, 0, 0, 1)))[3]
+    assert info['failure'], ('distractor in the zone', seed)
+    env.seed(seed)
+    env.reset()
+    s = env.xy(env.goals[0])
+    tgt = np.array([t.line_x - 0.05, 0.0])
+    u = (tgt - s) / np.linalg.norm(tgt - s)
+    info = env.step(clip_action(s, tgt + 0.0325 * u, (0, 0, 0, 1)))[3]
+    assert info['failure'] and t.violated, ('line crossed', seed)
+    env.close()
+";
+        py.run(code, None, None).expect("sweep failure rules");
+    });
+}
