@@ -415,7 +415,7 @@ fn cli_rollout_prints_success_per_task_and_vima_is_not_wired() {
 }
 
 #[test]
-fn env_rejects_float64_actions_like_gym_box() {
+fn dtypes_match_and_float64_actions_are_rejected_like_gym_box() {
     use pyo3::prelude::*;
     vima_harness::env::python::init_python().unwrap();
     Python::attach(|py| {
@@ -423,7 +423,13 @@ fn env_rejects_float64_actions_like_gym_box() {
 import numpy as np, vima_sim
 env = vima_sim.make('rotate', seed=0)
 env.seed(0)
-env.reset()
+obs = env.reset()
+assert type(obs['ee']) is int
+for v in ('front', 'top'):
+    assert obs['rgb'][v].dtype == np.uint8 and obs['rgb'][v].shape == (3, 128, 256)
+    assert obs['segm'][v].dtype == np.uint8 and obs['segm'][v].shape == (128, 256)
+b = env.meta_info['action_bounds']
+assert b['low'].dtype == np.float32 and b['high'].dtype == np.float32
 a = {'pose0_position': np.array([0.5, 0.0]), 'pose0_rotation': np.array([0, 0, 0, 1.0]),
      'pose1_position': np.array([0.5, 0.1]), 'pose1_rotation': np.array([0, 0, 0, 1.0])}
 try:
