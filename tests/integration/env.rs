@@ -383,7 +383,7 @@ fn hung_worker_is_restarted_after_the_timeout() {
 }
 
 #[test]
-fn cli_rollout_prints_success_per_task_and_vima_is_not_wired() {
+fn cli_rollout_prints_success_per_task() {
     let out = Command::new(EXE)
         .args([
             "rollout",
@@ -404,6 +404,11 @@ fn cli_rollout_prints_success_per_task_and_vima_is_not_wired() {
     let s = String::from_utf8_lossy(&out.stdout);
     assert!(s.contains("rotate") && s.contains("follow_order"), "{s}");
     assert!(s.contains("3/3"), "{s}");
+}
+
+/// Until the model is wired to episodes, `--policy vima` must say so and exit 2.
+#[test]
+fn cli_vima_policy_is_not_yet_wired() {
     let out = Command::new(EXE)
         .args([
             "rollout", "--policy", "vima", "--model", "m.ckpt", "--tasks", "rotate",
