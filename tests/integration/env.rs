@@ -383,7 +383,7 @@ fn hung_worker_is_restarted_after_the_timeout() {
 }
 
 #[test]
-fn cli_rollout_prints_success_per_task_and_a_missing_model_is_an_error() {
+fn cli_rollout_prints_success_per_task() {
     let out = Command::new(EXE)
         .args([
             "rollout",
@@ -404,6 +404,11 @@ fn cli_rollout_prints_success_per_task_and_a_missing_model_is_an_error() {
     let s = String::from_utf8_lossy(&out.stdout);
     assert!(s.contains("rotate") && s.contains("follow_order"), "{s}");
     assert!(s.contains("3/3"), "{s}");
+}
+
+/// `--policy vima` with a checkpoint that does not exist exits 2 and names the file.
+#[test]
+fn cli_vima_policy_with_a_missing_model_is_an_error() {
     let out = Command::new(EXE)
         .args([
             "rollout", "--policy", "vima", "--model", "m.ckpt", "--tasks", "rotate",
@@ -415,7 +420,7 @@ fn cli_rollout_prints_success_per_task_and_a_missing_model_is_an_error() {
 }
 
 #[test]
-fn env_rejects_float64_actions_like_gym_box() {
+fn dtypes_match_and_float64_actions_are_rejected_like_gym_box() {
     use pyo3::prelude::*;
     vima_harness::env::python::init_python().unwrap();
     Python::attach(|py| {
@@ -423,7 +428,13 @@ fn env_rejects_float64_actions_like_gym_box() {
 import numpy as np, vima_sim
 env = vima_sim.make('rotate', seed=0)
 env.seed(0)
-env.reset()
+obs = env.reset()
+assert type(obs['ee']) is int
+for v in ('front', 'top'):
+    assert obs['rgb'][v].dtype == np.uint8 and obs['rgb'][v].shape == (3, 128, 256)
+    assert obs['segm'][v].dtype == np.uint8 and obs['segm'][v].shape == (128, 256)
+b = env.meta_info['action_bounds']
+assert b['low'].dtype == np.float32 and b['high'].dtype == np.float32
 a = {'pose0_position': np.array([0.5, 0.0]), 'pose0_rotation': np.array([0, 0, 0, 1.0]),
      'pose1_position': np.array([0.5, 0.1]), 'pose1_rotation': np.array([0, 0, 0, 1.0])}
 try:
@@ -477,5 +488,92 @@ for b in (5, 6, 7):
 env.close()
 ";
         py.run(code, None, None).expect("projection check");
+    });
+}
+
+#[test]
+fn wrong_moves_fail_as_the_spec_says() {
+    use pyo3::prelude::*;
+    vima_harness::env::python::init_python().unwrap();
+    // Scripted mistakes, built from privileged state, against each task's failure rule.
+    Python::attach(|py| {
+        let code = c"
+import math, numpy as np, vima_sim
+from vima_sim.tasks import GoalOracle
+from vima_sim.core import clip_action, yaw_quat
+
+def move(env, bid, xy, dyaw=0.0):
+    o = GoalOracle(env)
+    pick = o.pick_point(bid)
+    pos, _ = env.pose(bid)
+    rot = np.array([[math.cos(dyaw), -math.sin(dyaw)], [math.sin(dyaw), math.cos(dyaw)]])
+    place = np.asarray(xy) - rot @ (pos[:2] - pick)
+    return env.step(clip_action(pick, place, yaw_quat(dyaw)))[3]
+
+def fresh(task, seed):
+    env = vima_sim.make(task, seed=seed); env.seed(seed); env.reset(); return env
+
+for seed in range(5):
+    # visual_manipulation: dragged object put onto the distractor -> failure
+    env = fresh('visual_manipulation', seed)
+    d = env.distractors[0]; g = env.goals[0]
+    info = move(env, g.obj, env.xy(d))
+    assert info['failure'] and not info['success'], ('vm', seed, info)
+    # follow_order: moving the distractor does not complete the next goal -> failure
+    env = fresh('follow_order', seed)
+    info = move(env, env.distractors[0], (0.7, 0.4) if env.xy(env.distractors[0])[1] < 0 else (0.7, -0.4))
+    assert info['failure'], ('fo', seed, info)
+    # manipulate_old_neighbor: the neighbour first -> failure
+    env = fresh('manipulate_old_neighbor', seed)
+    info = move(env, env.goals[1].obj, env.goals[1].pos)
+    assert info['failure'], ('mon', seed, info)
+    # pick_in_order_then_restore: base_obj_2 before base_obj_1 -> failure
+    env = fresh('pick_in_order_then_restore', seed)
+    info = move(env, env.goals[0].obj, env.goals[1].pos)
+    assert info['failure'], ('pio', seed, info)
+    # rotate: the wrong direction is no success
+    env = fresh('rotate', seed)
+    g = env.goals[0]; _, yaw = env.pose(g.obj)
+    wrong = -((g.yaw - yaw + math.pi) % (2 * math.pi) - math.pi)
+    info = move(env, g.obj, g.pos, wrong)
+    assert not info['success'], ('rot', seed, info)
+    # rearrange_then_restore: restoring before rearranging does not finish the task
+    env = fresh('rearrange_then_restore', seed)
+    info = env.step(None)[3]
+    assert not info['success'] and not info['failure']
+";
+        py.run(code, None, None).expect("failure rules");
+    });
+}
+
+#[test]
+fn sweeping_a_distractor_or_past_the_line_fails() {
+    use pyo3::prelude::*;
+    vima_harness::env::python::init_python().unwrap();
+    Python::attach(|py| {
+        let code = c"
+import numpy as np, vima_sim
+from vima_sim.core import clip_action
+for seed in range(5):
+    env = vima_sim.make('sweep_without_exceeding', seed=seed)
+    env.seed(seed)
+    env.reset()
+    t = env.task
+    x0, x1, _ = t.zone
+    c = np.array([(x0 + x1) / 2, 0.0])
+    s = env.xy(env.distractors[0])
+    u = (c - s) / np.linalg.norm(c - s)
+    info = env.step(clip_action(s, c + 0.0325 * u, (0, 0, 0, 1)))[3]
+    assert info['failure'], ('distractor in the zone', seed)
+    env.seed(seed)
+    env.reset()
+    s = env.xy(env.goals[0])
+    tgt = np.array([t.line_x - 0.05, 0.0])
+    u = (tgt - s) / np.linalg.norm(tgt - s)
+    info = env.step(clip_action(s, tgt + 0.0325 * u, (0, 0, 0, 1)))[3]
+    assert info['failure'] and t.violated, ('line crossed', seed)
+    env.close()
+";
+        py.run(code, None, None).expect("sweep failure rules");
     });
 }
