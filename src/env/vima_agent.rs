@@ -121,10 +121,11 @@ pub fn undiscretize(d: &DiscreteAction, meta: &MetaInfo, bins: &[Vec<usize>]) ->
 }
 
 type Loaded = (Arc<VimaPolicy>, Arc<PromptTokenizer>);
+type Cache = Mutex<HashMap<(PathBuf, Option<PathBuf>), Loaded>>;
 
 /// Policies and tokenizers already loaded in this process (a worker runs many episodes).
-fn cache() -> &'static Mutex<HashMap<(PathBuf, Option<PathBuf>), Loaded>> {
-    static C: OnceLock<Mutex<HashMap<(PathBuf, Option<PathBuf>), Loaded>>> = OnceLock::new();
+fn cache() -> &'static Cache {
+    static C: OnceLock<Cache> = OnceLock::new();
     C.get_or_init(|| Mutex::new(HashMap::new()))
 }
 
