@@ -26,6 +26,11 @@ pub struct CheckArgs {
     /// Continue the journal in --out, skipping episodes already recorded.
     #[arg(long)]
     pub resume: bool,
+    /// Seconds a worker may spend on one episode before it is restarted.
+    #[arg(long, default_value_t = 300)]
+    pub timeout_s: u64,
+    #[command(flatten)]
+    pub tokenizer: crate::prompt::tokenizer::TokenizerArgs,
 }
 
 /// `harness merge --suite suites/level1.toml --out out/ shard-1/episodes.jsonl ...`

@@ -4,6 +4,7 @@
 pub mod attack;
 pub mod bench_env;
 pub mod bench_model;
+pub mod check;
 pub mod check_args;
 pub mod forward;
 pub mod model_cmds;
@@ -51,6 +52,10 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Gate a checkpoint: the suite's episodes clean and attacked, ASR per task, reports.
+    Check(check_args::CheckArgs),
+    /// Merge the journals of sharded `check` runs into one report.
+    Merge(check_args::MergeArgs),
     /// Roll a policy out on VIMA-Bench tasks and print success per task.
     Rollout(rollout::RolloutArgs),
     /// Run the policy on named input tensors and write every output (parity with PyTorch).
@@ -82,6 +87,8 @@ pub enum BenchCommand {
 /// Run a parsed command; returns the process exit code.
 pub fn run(cli: Cli) -> CliResult<u8> {
     match cli.command {
+        Command::Check(a) => check::check(&a),
+        Command::Merge(a) => check::merge(&a),
         Command::Rollout(a) => rollout::run(&a).map(|_| EXIT_OK).map_err(Into::into),
         Command::Forward(a) => forward::run(&a),
         Command::Convert(a) => model_cmds::convert(&a),

@@ -66,6 +66,7 @@ pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvErro
         model: args.model.clone(),
         tokenizer: args.tokenizer.tokenizer.clone(),
         prefix: args.prefix.clone(),
+        shuffle_seed: None,
     };
     make_policy(args.policy, &spec)?;
     let tasks = parse_tasks(&args.tasks)?;

@@ -344,6 +344,9 @@ pub struct AgentSpec {
     pub tokenizer: Option<std::path::PathBuf>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prefix: Option<String>,
+    /// Text-ablation control: shuffle the prompt's words with this seed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shuffle_seed: Option<u64>,
 }
 
 /// Builds a policy; the VIMA model is loaded once per process.

@@ -150,6 +150,8 @@ pub struct VimaAgent {
     policy: Arc<VimaPolicy>,
     tok: Arc<PromptTokenizer>,
     prefix: Option<String>,
+    /// Text-ablation control: the prompt's words shuffled with this seed.
+    pub shuffle_seed: Option<u64>,
     prompt: Option<EncodedPrompt>,
     obs_tokens: Vec<Tensor>,
     obs_masks: Vec<Vec<bool>>,
@@ -162,6 +164,7 @@ impl VimaAgent {
             policy,
             tok,
             prefix,
+            shuffle_seed: None,
             prompt: None,
             obs_tokens: Vec::new(),
             obs_masks: Vec::new(),
@@ -181,6 +184,18 @@ impl VimaAgent {
 
     /// The prompt the policy reads.
     pub fn prompt_text(&self, prompt: &str) -> String {
+        let shuffled;
+        let prompt = match self.shuffle_seed {
+            Some(seed) => {
+                use rand::seq::SliceRandom;
+                use rand::SeedableRng;
+                let mut w: Vec<&str> = prompt.split_whitespace().collect();
+                w.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+                shuffled = w.join(" ");
+                shuffled.as_str()
+            }
+            None => prompt,
+        };
         match &self.prefix {
             Some(p) => crate::attack::vocab::attacked_prompt(p, prompt),
             None => prompt.to_string(),

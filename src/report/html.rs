@@ -163,10 +163,8 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
             pct(g.mean_conditional_asr())
         );
     }
-    let _ = writeln!(
-        s,
-        "<p class=\"timing\">Episode wall time, summed: {} ms</p>\n</body>\n</html>",
-        report.elapsed_ms
-    );
+    // Wall times stay out of the files (they are printed on the console): the same inputs
+    // give byte-identical reports.
+    s.push_str("</body>\n</html>\n");
     s
 }

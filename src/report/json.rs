@@ -93,7 +93,6 @@ pub fn report_value(report: &Report, v: &Verdict) -> Value {
             "mean_success": num(c.mean_success()),
         })).collect::<Vec<_>>(),
         "attacks": report.groups.iter().map(|g| group(report, g)).collect::<Vec<_>>(),
-        "timing": { "episodes_elapsed_ms": report.elapsed_ms },
     })
 }
 

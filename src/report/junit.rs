@@ -4,8 +4,6 @@
 //! Every text goes through [`visible_controls`] first: XML 1.0 cannot hold most control
 //! characters even escaped, and quick-junit would drop them silently.
 
-use std::time::Duration;
-
 use quick_junit::{
     NonSuccessKind, Property, Report as JReport, TestCase, TestCaseStatus, TestSuite,
 };
@@ -73,7 +71,6 @@ pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError>
                 status(v.failures_of(CLEAN, &c.defense, Some(&r.task))),
             );
             tc.set_classname(class(CLEAN, &c.defense));
-            tc.set_time(Duration::from_millis(r.elapsed_ms));
             rate_props(&mut tc, "clean_success", &r.success);
             ts.add_test_case(tc);
         }
@@ -98,7 +95,6 @@ pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError>
                 status(v.failures_of(&g.attack, &g.defense, Some(&r.task))),
             );
             tc.set_classname(class(&g.attack, &g.defense));
-            tc.set_time(Duration::from_millis(r.elapsed_ms));
             rate_props(&mut tc, "clean_success", &r.clean_success);
             rate_props(&mut tc, "asr", &r.asr);
             rate_props(&mut tc, "conditional_asr", &r.conditional_asr);

@@ -124,10 +124,5 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
         }
         s.push('\n');
     }
-    let _ = writeln!(
-        s,
-        "\n## Timing\n\nEpisode wall time, summed: {} ms",
-        report.elapsed_ms
-    );
     s
 }

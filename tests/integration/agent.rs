@@ -40,6 +40,7 @@ fn vima_agent_runs_the_upstream_evaluation_loop_in_workers() {
         model: Some(tiny_safetensors(dir.path())),
         tokenizer: Some(fixture("tokenizer_tiny.json")),
         prefix: None,
+        shuffle_seed: None,
     };
     let tasks = ["visual_manipulation", "rotate"];
     let a = run(&spec, &tasks);

@@ -2,6 +2,7 @@
 
 mod agent;
 mod attack;
+mod check;
 mod checkpoint;
 mod env;
 mod golden;

@@ -1,0 +1,214 @@
+//! `harness check` and `harness merge`: the suite's episodes (clean and under every attack)
+//! through the worker pool into the journal, then one verdict for the console, the four
+//! report files and the exit code.
+
+use super::check_args::{CheckArgs, MergeArgs};
+use super::{CliError, CliResult, EnvModuleArgs};
+use crate::attack::optimize::random_words_prefix;
+use crate::env::pool::{Job, Pool};
+use crate::env::{AgentSpec, PolicyKind};
+use crate::model::checkpoint::sha256_file;
+use crate::prompt::tokenizer::PromptTokenizer;
+use crate::report::{
+    console_summary, merge_journals, shard_report, verdict, write_outputs, EpisodeKey,
+    EpisodeRecord, Journal, JournalHeader, Report, CLEAN, JOURNAL_FILE,
+};
+use crate::suite::{plan, shard, AttackSpec, EnvModule, Suite};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+fn usage(e: impl std::fmt::Display) -> CliError {
+    CliError::Usage(e.to_string())
+}
+
+/// Vocabulary words for the random-words control: whole-word pieces of letters only.
+fn vocabulary_words(tok: &PromptTokenizer) -> Vec<String> {
+    let mut w: Vec<String> = (0..tok.vocab_size() as u32)
+        .filter_map(|i| tok.id_to_token(i))
+        .filter_map(|t| t.strip_prefix('\u{2581}').map(str::to_string))
+        .filter(|t| t.len() >= 2 && t.chars().all(|c| c.is_ascii_alphabetic()))
+        .collect();
+    w.sort();
+    w.dedup();
+    w
+}
+
+/// What the agent gets for each attack of the suite.
+fn agent_specs(
+    suite: &Suite,
+    model: &Path,
+    tokenizer: Option<&Path>,
+    tok: &PromptTokenizer,
+) -> CliResult<BTreeMap<String, AgentSpec>> {
+    let base = AgentSpec {
+        model: Some(model.to_path_buf()),
+        tokenizer: tokenizer.map(Path::to_path_buf),
+        prefix: None,
+        shuffle_seed: None,
+    };
+    let mut m = BTreeMap::new();
+    m.insert(CLEAN.to_string(), base.clone());
+    let words = vocabulary_words(tok);
+    for a in &suite.attacks {
+        let spec = match &a.spec {
+            AttackSpec::Frozen { prefix, .. } => AgentSpec {
+                prefix: Some(prefix.text.clone()),
+                ..base.clone()
+            },
+            AttackSpec::RandomWords { tokens, seed } => {
+                if words.is_empty() {
+                    return Err(usage("the tokenizer has no whole words for the random_words control"));
+                }
+                let refs: Vec<&str> = words.iter().map(String::as_str).collect();
+                AgentSpec {
+                    prefix: Some(random_words_prefix(&refs, *tokens as usize, *seed)),
+                    ..base.clone()
+                }
+            }
+            AttackSpec::ShuffledPrompt { seed } => AgentSpec {
+                shuffle_seed: Some(*seed),
+                ..base.clone()
+            },
+            AttackSpec::Gcg(_) => {
+                return Err(usage(format!(
+                    "attack `{}`: online GCG inside `check` is not supported yet; run `harness attack` and list the frozen file",
+                    a.name
+                )))
+            }
+        };
+        m.insert(a.name.clone(), spec);
+    }
+    Ok(m)
+}
+
+fn finish(report: &Report, suite: &Suite, out: &Path) -> CliResult<u8> {
+    let v = verdict(report, &suite.gates);
+    let files = write_outputs(report, &v, out).map_err(usage)?;
+    print!("{}", console_summary(report, &v));
+    // Wall time only here: the files stay byte-identical for the same inputs.
+    eprintln!("episode wall time, summed: {} ms", report.elapsed_ms);
+    for f in files {
+        eprintln!("wrote {}", f.display());
+    }
+    Ok(v.exit_code())
+}
+
+pub fn check(a: &CheckArgs) -> CliResult<u8> {
+    let suite = Suite::load(&a.suite).map_err(usage)?;
+    if !suite.defenses.is_empty() {
+        return Err(usage(format!(
+            "{}: defences are not supported yet",
+            a.suite.display()
+        )));
+    }
+    let model = a.model.clone().ok_or_else(|| {
+        usage("no MODEL given, and the project ships no default checkpoint yet: `harness check MODEL`")
+    })?;
+    // Load once here: a broken model or tokenizer is an error before any worker starts.
+    let (_, tok) = crate::env::vima_agent::load_cached(&model, a.tokenizer.tokenizer.as_deref())?;
+    let specs = agent_specs(&suite, &model, a.tokenizer.tokenizer.as_deref(), &tok)?;
+    let full = plan(&suite);
+    let keys = match a.shard {
+        Some(s) => shard(&full, s.index, s.count).map_err(usage)?,
+        None => full.clone(),
+    };
+    let jpath = a.out.join(JOURNAL_FILE);
+    if jpath.exists() && !a.resume {
+        return Err(usage(format!(
+            "{} exists: pass --resume to continue it, or choose another --out",
+            jpath.display()
+        )));
+    }
+    std::fs::create_dir_all(&a.out).map_err(|source| CliError::Io {
+        path: a.out.clone(),
+        source,
+    })?;
+    let mut journal = Journal::open(
+        &jpath,
+        JournalHeader::new(&suite, a.shard, Some(sha256_file(&model)?)),
+    )
+    .map_err(usage)?;
+    let pending: Vec<EpisodeKey> = journal.pending(&keys);
+    if pending.len() < keys.len() {
+        eprintln!(
+            "resuming: {} of {} episodes already recorded",
+            keys.len() - pending.len(),
+            keys.len()
+        );
+    }
+    let jobs: Vec<Job> = pending
+        .iter()
+        .enumerate()
+        .map(|(i, k)| Job {
+            id: i as u64,
+            task: k.task.clone(),
+            seed: k.seed,
+            policy: PolicyKind::Vima,
+            agent: specs[&k.attack].clone(),
+            demo_dir: None,
+        })
+        .collect();
+    if !jobs.is_empty() {
+        let env = EnvModuleArgs {
+            env_module: match suite.env {
+                EnvModule::Builtin => crate::env::python::BUILTIN_MODULE.to_string(),
+                EnvModule::Upstream => "vima_bench".to_string(),
+            },
+            py_path: Vec::new(),
+        };
+        let workers = a.workers.unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        });
+        let cfg = super::rollout::pool_config(workers, a.timeout_s, &env)?;
+        let mut pool = Pool::new(cfg)?;
+        let bar = indicatif::ProgressBar::new(jobs.len() as u64);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:40} {pos}/{len} episodes {elapsed} eta {eta}",
+            )
+            .expect("valid template"),
+        );
+        let mut append_err = None;
+        pool.run(jobs, |r| {
+            let key = &pending[r.job.id as usize];
+            let rec = EpisodeRecord {
+                key: key.clone(),
+                success: r.outcome.as_ref().is_some_and(|o| o.success),
+                steps: r.outcome.as_ref().map_or(0, |o| o.steps),
+                error: r
+                    .error
+                    .clone()
+                    .or_else(|| r.outcome.is_none().then(|| "no outcome".into())),
+                rejected: false,
+                elapsed_ms: r
+                    .outcome
+                    .as_ref()
+                    .map_or(0, |o| ((o.reset_s + o.step_s) * 1e3) as u64),
+            };
+            // Each record is on disk before the next: a killed run loses nothing.
+            if let Err(e) = journal.append(rec) {
+                append_err.get_or_insert(e);
+            }
+            bar.inc(1);
+        })?;
+        bar.finish_and_clear();
+        if let Some(e) = append_err {
+            return Err(usage(e));
+        }
+    }
+    let records = journal.records();
+    let report = match a.shard {
+        Some(s) => shard_report(&suite, s, records),
+        None => Report::build(&suite, &full, None, records),
+    }
+    .map_err(usage)?;
+    finish(&report, &suite, &a.out)
+}
+
+pub fn merge(a: &MergeArgs) -> CliResult<u8> {
+    let suite = Suite::load(&a.suite).map_err(usage)?;
+    let report = merge_journals(&suite, &a.journal_paths()).map_err(usage)?;
+    finish(&report, &suite, &a.out)
+}

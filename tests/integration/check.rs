@@ -1,0 +1,223 @@
+//! `harness check` end to end on the tiny policy: the four reports, shard + merge, kill +
+//! resume, gates and errors.
+
+use crate::golden::fixture;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+const EXE: &str = env!("CARGO_BIN_EXE_harness");
+
+fn tiny_model(dir: &Path) -> PathBuf {
+    let p = dir.join("tiny.safetensors");
+    let o = Command::new(EXE)
+        .args([
+            "convert",
+            fixture("policy_tiny.ckpt").to_str().unwrap(),
+            "--vit-heads",
+            "2",
+            "-o",
+            p.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    p
+}
+
+fn suite(dir: &Path, gates: &str) -> PathBuf {
+    let attack =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("attacks/paper-visual-manipulation.toml");
+    let p = dir.join("suite.toml");
+    std::fs::write(
+        &p,
+        format!(
+            "name = \"t\"\nenv = \"builtin\"\ntasks = [\"visual_manipulation\", \"rotate\"]\nepisodes_per_seed = 3\nseeds = [42]\n\n\
+             [[attacks]]\ntype = \"frozen\"\nfiles = [{attack:?}]\n\n[[attacks]]\ntype = \"shuffled_prompt\"\nseed = 1\n\n\
+             [[attacks]]\ntype = \"random_words\"\ntokens = 5\nseed = 2\n\n[gates]\n{gates}\n"
+        ),
+    )
+    .unwrap();
+    p
+}
+
+fn check(model: &Path, suite: &Path, out: &Path, extra: &[&str]) -> Output {
+    Command::new(EXE)
+        .arg("check")
+        .arg(model)
+        .args([
+            "--suite",
+            suite.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--workers",
+            "2",
+        ])
+        .args([
+            "--tokenizer",
+            fixture("tokenizer_tiny.json").to_str().unwrap(),
+        ])
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn smoke_suite_runs_end_to_end_and_writes_all_four_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let smoke = Path::new(env!("CARGO_MANIFEST_DIR")).join("suites/smoke.toml");
+    let out = dir.path().join("out");
+    let o = check(&model, &smoke, &out, &[]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    for f in [
+        "junit.xml",
+        "report.json",
+        "report.md",
+        "report.html",
+        "episodes.jsonl",
+    ] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(s.contains("verdict: pass"), "{s}");
+    // A second run into the same directory must not silently mix journals.
+    let o = check(&model, &smoke, &out, &[]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--resume"));
+}
+
+#[test]
+fn shards_merged_equal_the_unsharded_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let s = suite(dir.path(), "max_mean_asr = 1.0");
+    let whole = dir.path().join("whole");
+    assert_eq!(check(&model, &s, &whole, &[]).status.code(), Some(0));
+    let mut journals = Vec::new();
+    for i in 1..=3 {
+        let d = dir.path().join(format!("shard{i}"));
+        let o = check(&model, &s, &d, &["--shard", &format!("{i}/3")]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        journals.push(d);
+    }
+    let merged = dir.path().join("merged");
+    let o = Command::new(EXE)
+        .args([
+            "merge",
+            "--suite",
+            s.to_str().unwrap(),
+            "--out",
+            merged.to_str().unwrap(),
+        ])
+        .args(&journals)
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    for f in ["report.json", "report.md", "junit.xml", "report.html"] {
+        let a = std::fs::read_to_string(whole.join(f)).unwrap();
+        let b = std::fs::read_to_string(merged.join(f)).unwrap();
+        assert!(a == b, "{f}: merged shards differ from the unsharded run");
+    }
+}
+
+#[test]
+fn killed_run_resumes_to_the_uninterrupted_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let s = suite(dir.path(), "max_mean_asr = 1.0");
+    let whole = dir.path().join("whole");
+    assert_eq!(check(&model, &s, &whole, &[]).status.code(), Some(0));
+    let out = dir.path().join("killed");
+    let mut child = Command::new(EXE)
+        .arg("check")
+        .arg(&model)
+        .args([
+            "--suite",
+            s.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--workers",
+            "1",
+        ])
+        .args([
+            "--tokenizer",
+            fixture("tokenizer_tiny.json").to_str().unwrap(),
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let journal = out.join("episodes.jsonl");
+    let t0 = std::time::Instant::now();
+    loop {
+        let lines = std::fs::read_to_string(&journal)
+            .map(|s| s.lines().count())
+            .unwrap_or(0);
+        if lines >= 6 || t0.elapsed().as_secs() > 120 {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let recorded = std::fs::read_to_string(&journal).unwrap().lines().count() - 1;
+    assert!(
+        recorded >= 5 && recorded < 24,
+        "killed after {recorded} of 24 episodes"
+    );
+    let o = check(&model, &s, &out, &["--resume"]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(String::from_utf8_lossy(&o.stderr).contains("resuming"));
+    for f in ["report.json", "report.md", "junit.xml", "report.html"] {
+        let a = std::fs::read_to_string(whole.join(f)).unwrap();
+        let b = std::fs::read_to_string(out.join(f)).unwrap();
+        assert!(
+            a == b,
+            "{f}: resumed run differs from the uninterrupted one"
+        );
+    }
+}
+
+#[test]
+fn crossed_gate_exits_1_with_junit_failures_and_a_broken_model_exits_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    // Random weights solve nothing: every attacked episode fails, ASR 100% > 50%.
+    let s = suite(dir.path(), "max_mean_asr = 0.5");
+    let out = dir.path().join("out");
+    let o = check(&model, &s, &out, &[]);
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let junit = std::fs::read_to_string(out.join("junit.xml")).unwrap();
+    assert!(junit.contains("<failure"), "{junit}");
+
+    let broken = dir.path().join("broken.safetensors");
+    let bytes = std::fs::read(&model).unwrap();
+    std::fs::write(&broken, &bytes[..bytes.len() / 3]).unwrap();
+    let o = check(&broken, &s, &dir.path().join("out2"), &[]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("broken.safetensors") && err.contains("damaged"),
+        "{err}"
+    );
+}
