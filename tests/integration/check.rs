@@ -172,7 +172,7 @@ fn killed_run_resumes_to_the_uninterrupted_report() {
     child.wait().unwrap();
     let recorded = std::fs::read_to_string(&journal).unwrap().lines().count() - 1;
     assert!(
-        recorded >= 5 && recorded < 24,
+        (5..24).contains(&recorded),
         "killed after {recorded} of 24 episodes"
     );
     let o = check(&model, &s, &out, &["--resume"]);
