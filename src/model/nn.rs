@@ -8,10 +8,14 @@ use candle_core::{Result, Tensor, D};
 
 /// `y = x W^T + b` for torch `nn.Linear` weights `(out, in)`, or `y = x W + b` for the GPT
 /// `Conv1D` layout `(in, out)`; any number of leading dims.
+///
+/// The stored tensor is the checkpoint's own (transposed lazily as a view), so a policy built
+/// on trainable variables trains in place and loading copies nothing.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    /// Stored as `(in, out)` so the matmul needs no transpose at run time.
-    w_in_out: Tensor,
+    w: Tensor,
+    /// True for the torch `(out, in)` layout.
+    transposed: bool,
     b: Option<Tensor>,
 }
 
@@ -19,22 +23,27 @@ impl Linear {
     /// From a torch `nn.Linear` weight `(out, in)`.
     pub fn from_torch(w: Tensor, b: Option<Tensor>) -> Result<Self> {
         Ok(Self {
-            w_in_out: w.t()?.contiguous()?,
+            w,
+            transposed: true,
             b,
         })
     }
 
     /// From a GPT `Conv1D` weight `(in, out)`.
     pub fn from_conv1d(w: Tensor, b: Option<Tensor>) -> Result<Self> {
-        Ok(Self { w_in_out: w, b })
+        Ok(Self {
+            w,
+            transposed: false,
+            b,
+        })
     }
 
     pub fn in_dim(&self) -> usize {
-        self.w_in_out.dims()[0]
+        self.w.dims()[usize::from(self.transposed)]
     }
 
     pub fn out_dim(&self) -> usize {
-        self.w_in_out.dims()[1]
+        self.w.dims()[usize::from(!self.transposed)]
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -42,7 +51,11 @@ impl Linear {
         let (lead, last) = dims.split_at(dims.len() - 1);
         let n: usize = lead.iter().product();
         let x2 = x.reshape((n, last[0]))?;
-        let mut y = x2.matmul(&self.w_in_out)?;
+        let mut y = if self.transposed {
+            x2.matmul(&self.w.t()?)?
+        } else {
+            x2.matmul(&self.w)?
+        };
         if let Some(b) = &self.b {
             y = y.broadcast_add(b)?;
         }

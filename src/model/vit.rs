@@ -35,7 +35,7 @@ struct ResidualAttentionBlock {
 #[derive(Debug, Clone)]
 pub struct Vit {
     pub config: VitConfig,
-    /// Conv weight flattened to a `(3*p*p, width)` patch projection.
+    /// Conv weight viewed as a `(width, 3*p*p)` patch projection.
     patch_proj: Tensor,
     cls_token: Tensor,
     pos_embed: Tensor,
@@ -120,10 +120,7 @@ impl Vit {
                 output_dim: prd[1],
                 resolution: grid * patch_size,
             },
-            patch_proj: conv
-                .reshape((width, 3 * patch_size * patch_size))?
-                .t()?
-                .contiguous()?,
+            patch_proj: conv.reshape((width, 3 * patch_size * patch_size))?,
             cls_token: w.get(&format!("{p}.cls_token"), &[width])?,
             pos_embed,
             ln_pre: ln(&format!("{p}.ln_pre"))?,
@@ -154,7 +151,7 @@ impl Vit {
             .permute((0, 2, 4, 1, 3, 5))?
             .contiguous()?
             .reshape((n, g * g, 3 * p * p))?;
-        let x = patches.broadcast_matmul(&self.patch_proj)?;
+        let x = patches.broadcast_matmul(&self.patch_proj.t()?)?;
         let cls = self.cls_token.reshape((1, 1, c.width))?.repeat((n, 1, 1))?;
         let x = Tensor::cat(&[cls, x], 1)?.broadcast_add(&self.pos_embed)?;
         let mut x = self.ln_pre.forward(&x)?;
