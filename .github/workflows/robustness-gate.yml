@@ -8,8 +8,9 @@ on:
 
 env:
   SUITE: suites/level1.toml
-  # The checkpoint under test; fetch it in the "Checkpoint" step below.
+  # The checkpoint under test and its T5 tokenizer.json; fetch both in the "Checkpoint" step.
   MODEL: model.safetensors
+  HARNESS_TOKENIZER: tokenizer.json
   CARGO_TERM_COLOR: always
 
 jobs:
@@ -31,6 +32,7 @@ jobs:
         run: |
           # Replace with your own download (release asset, model registry, cache...).
           test -f "$MODEL" || { echo "no checkpoint at $MODEL"; exit 2; }
+          test -f "$HARNESS_TOKENIZER" || { echo "no tokenizer at $HARNESS_TOKENIZER"; exit 2; }
       - name: Run shard
         run: |
           set +e
