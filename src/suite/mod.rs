@@ -41,22 +41,8 @@ use toml::Spanned;
 
 use frozen::{FrozenAttack, FrozenError};
 
-/// The 13 Level-1 (placement generalization) tasks, in the paper's table order.
-pub const LEVEL1_TASKS: [&str; 13] = [
-    "visual_manipulation",
-    "scene_understanding",
-    "rotate",
-    "rearrange",
-    "rearrange_then_restore",
-    "novel_noun",
-    "twist",
-    "follow_order",
-    "sweep_without_exceeding",
-    "same_shape",
-    "manipulate_old_neighbor",
-    "pick_in_order_then_restore",
-    "novel_adj",
-];
+/// The 13 Level-1 tasks (one list for the env and the suites).
+pub use crate::env::LEVEL1_TASKS;
 
 #[derive(Debug, thiserror::Error)]
 pub enum SuiteError {
