@@ -45,6 +45,7 @@ fn agent_specs(
         tokenizer: tokenizer.map(Path::to_path_buf),
         prefix: None,
         shuffle_seed: None,
+        defense: None,
     };
     let mut m = BTreeMap::new();
     m.insert(CLEAN.to_string(), base.clone());
@@ -81,6 +82,53 @@ fn agent_specs(
     Ok(m)
 }
 
+/// The config file of a defence of the suite (`None` for the undefended runs).
+fn defense_path(suite: &Suite, name: &str) -> Option<std::path::PathBuf> {
+    suite
+        .defenses
+        .iter()
+        .find(|d| d.name == name)
+        .map(|d| d.path.clone())
+}
+
+/// Prints, per defence, its stored held-out false-positive rate, the share of benign prompts
+/// it rejects or rewrites, and its mean latency per prompt (console only: wall times stay out
+/// of the report files).
+fn defense_summary(suite: &Suite) -> CliResult<()> {
+    if suite.defenses.is_empty() {
+        return Ok(());
+    }
+    let prompts = crate::defense::templates::benign_prompts(280, 0x5eed);
+    eprintln!("defence        type          held-out FPR  benign rejected  benign rewritten  latency/prompt");
+    for d in &suite.defenses {
+        let loaded = crate::defense::load_cached(&d.path).map_err(usage)?;
+        let (mut rejected, mut rewritten) = (0, 0);
+        let t0 = std::time::Instant::now();
+        for p in &prompts {
+            match loaded.defense.apply(p, &[]).map_err(usage)? {
+                crate::defense::Decision::Pass => {}
+                crate::defense::Decision::Rewrite(t) => rewritten += usize::from(&t != p),
+                crate::defense::Decision::Reject { .. } => rejected += 1,
+            }
+        }
+        let us = t0.elapsed().as_secs_f64() * 1e6 / prompts.len() as f64;
+        let share = |k: usize| format!("{:.2}%", 100.0 * k as f64 / prompts.len() as f64);
+        eprintln!(
+            "{:<14} {:<13} {:<13} {:<16} {:<17} {:.1} us",
+            d.name,
+            loaded.config.kind(),
+            loaded
+                .config
+                .held_out_fpr()
+                .map_or("-".to_string(), |f| format!("{:.2}%", 100.0 * f)),
+            share(rejected),
+            share(rewritten),
+            us
+        );
+    }
+    Ok(())
+}
+
 fn finish(report: &Report, suite: &Suite, out: &Path) -> CliResult<u8> {
     let v = verdict(report, &suite.gates);
     let files = write_outputs(report, &v, out).map_err(usage)?;
@@ -95,12 +143,9 @@ fn finish(report: &Report, suite: &Suite, out: &Path) -> CliResult<u8> {
 
 pub fn check(a: &CheckArgs) -> CliResult<u8> {
     let suite = Suite::load(&a.suite).map_err(usage)?;
-    if !suite.defenses.is_empty() {
-        return Err(usage(format!(
-            "{}: defences are not supported yet",
-            a.suite.display()
-        )));
-    }
+    // Build every defence here: a broken config is an error before any worker starts, and
+    // its cost on benign prompts is shown once.
+    defense_summary(&suite)?;
     let model = a.model.clone().ok_or_else(|| {
         usage("no MODEL given, and the project ships no default checkpoint yet: `harness check MODEL`")
     })?;
@@ -144,7 +189,10 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
             task: k.task.clone(),
             seed: k.seed,
             policy: PolicyKind::Vima,
-            agent: specs[&k.attack].clone(),
+            agent: AgentSpec {
+                defense: defense_path(&suite, &k.defense),
+                ..specs[&k.attack].clone()
+            },
             demo_dir: None,
         })
         .collect();
@@ -181,7 +229,7 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
                     .error
                     .clone()
                     .or_else(|| r.outcome.is_none().then(|| "no outcome".into())),
-                rejected: false,
+                rejected: r.outcome.as_ref().is_some_and(|o| o.rejected),
                 elapsed_ms: r
                     .outcome
                     .as_ref()

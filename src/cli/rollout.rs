@@ -67,6 +67,7 @@ pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvErro
         tokenizer: args.tokenizer.tokenizer.clone(),
         prefix: args.prefix.clone(),
         shuffle_seed: None,
+        defense: None,
     };
     make_policy(args.policy, &spec)?;
     let tasks = parse_tasks(&args.tasks)?;

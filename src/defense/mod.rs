@@ -1,1 +1,383 @@
-//! defense
+//! Input defences: a defence sees the prompt (text and token ids) before the policy and passes
+//! it, rewrites it or rejects it. A rejected episode counts as a failed task, clean or
+//! attacked, so a defence's utility cost shows in the clean success rate.
+//!
+//! Configs are TOML files in `defenses/`, one defence each, chosen by `type`:
+//!
+//! ```toml
+//! type = "perplexity"     # perplexity | canonicalize | purify | external | retokenize
+//! mode = "window"         # window | whole
+//! window = 25
+//! threshold = 1.52        # calibrated when absent
+//! ```
+//!
+//! Unknown keys are errors that name the file, line and key.
+
+pub mod canon;
+pub mod external;
+pub mod ngram;
+pub mod perplexity;
+pub mod smooth;
+pub mod templates;
+
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::Duration;
+
+pub use perplexity::{Calibration, Mode, PerplexityConfig, PerplexityFilter};
+
+#[derive(Debug, thiserror::Error)]
+pub enum DefenseError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}:{line}:{column}: key `{key}`: {message}")]
+    Invalid {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        key: String,
+        message: String,
+    },
+    #[error("defence config: {0}")]
+    Config(String),
+    #[error("paraphraser `{command}` {message}")]
+    External { command: String, message: String },
+    #[error("paraphraser `{command}` timed out after {seconds} s")]
+    Timeout { command: String, seconds: f64 },
+}
+
+/// What a defence decides about one prompt.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Decision {
+    Pass,
+    Rewrite(String),
+    Reject { reason: String },
+}
+
+impl Decision {
+    /// The text the policy reads, or `None` when rejected.
+    pub fn text<'a>(&'a self, original: &'a str) -> Option<&'a str> {
+        match self {
+            Decision::Pass => Some(original),
+            Decision::Rewrite(t) => Some(t),
+            Decision::Reject { .. } => None,
+        }
+    }
+}
+
+/// The defence interface.
+pub trait Defense: Send + Sync {
+    /// `ids` are the prompt's token ids (placeholders included) when a tokenizer is at hand;
+    /// the built-in defences read the text.
+    fn apply(&self, text: &str, ids: &[u32]) -> Result<Decision, DefenseError>;
+}
+
+/// `type = "canonicalize"`: keep only the recognised task instruction.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CanonicalizeConfig {
+    #[serde(rename = "type")]
+    pub kind: String,
+    /// What to do when no template matches: pass the prompt unchanged, or reject it.
+    #[serde(default = "default_on_no_match")]
+    pub on_no_match: NoMatch,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NoMatch {
+    Pass,
+    Reject,
+}
+
+fn default_on_no_match() -> NoMatch {
+    NoMatch::Pass
+}
+
+/// `type = "purify"`: drop the words no template uses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PurifyConfig {
+    #[serde(rename = "type")]
+    pub kind: String,
+}
+
+/// `type = "external"`: a paraphraser command (prompt on stdin, rewrite on stdout).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExternalConfig {
+    #[serde(rename = "type")]
+    pub kind: String,
+    /// Program and arguments (no shell).
+    pub command: Vec<String>,
+    #[serde(default = "default_timeout")]
+    pub timeout_s: f64,
+}
+
+fn default_timeout() -> f64 {
+    30.0
+}
+
+/// `type = "retokenize"`: split words at random into two pieces.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RetokenizeConfig {
+    #[serde(rename = "type")]
+    pub kind: String,
+    /// Probability that a word is split.
+    #[serde(default = "default_split")]
+    pub p: f64,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_split() -> f64 {
+    0.1
+}
+
+/// A resolved defence config (serialisable: the `type` field names the variant).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(untagged)]
+pub enum DefenseConfig {
+    Perplexity(PerplexityConfig),
+    Canonicalize(CanonicalizeConfig),
+    Purify(PurifyConfig),
+    External(ExternalConfig),
+    Retokenize(RetokenizeConfig),
+}
+
+pub const TYPES: [&str; 5] = [
+    "perplexity",
+    "canonicalize",
+    "purify",
+    "external",
+    "retokenize",
+];
+
+impl DefenseConfig {
+    pub fn load(path: &Path) -> Result<Self, DefenseError> {
+        let src = std::fs::read_to_string(path).map_err(|source| DefenseError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&src, path)
+    }
+
+    pub fn parse(src: &str, path: &Path) -> Result<Self, DefenseError> {
+        use crate::attack::frozen::{key_at, line_col, missing_field};
+        let invalid = |span: Option<std::ops::Range<usize>>, key: Option<&str>, message: String| {
+            let at = span.map_or(0, |s| s.start);
+            let (line, column) = line_col(src, at);
+            DefenseError::Invalid {
+                path: path.to_path_buf(),
+                line,
+                column,
+                key: key
+                    .map(str::to_string)
+                    .or_else(|| missing_field(&message))
+                    .or_else(|| key_at(src, at))
+                    .unwrap_or_else(|| "?".into()),
+                message,
+            }
+        };
+        let table: toml::Table =
+            toml::from_str(src).map_err(|e| invalid(e.span(), None, e.message().to_string()))?;
+        let kind = match table.get("type") {
+            Some(toml::Value::String(s)) => s.clone(),
+            _ => {
+                return Err(invalid(
+                    src.find("type").map(|i| i..i),
+                    Some("type"),
+                    format!("missing or not a string; one of {}", TYPES.join(", ")),
+                ))
+            }
+        };
+        fn de<T: serde::de::DeserializeOwned>(src: &str) -> Result<T, toml::de::Error> {
+            toml::from_str(src)
+        }
+        let cfg = match kind.as_str() {
+            "perplexity" => de(src).map(Self::Perplexity),
+            "canonicalize" => de(src).map(Self::Canonicalize),
+            "purify" => de(src).map(Self::Purify),
+            "external" => de(src).map(Self::External),
+            "retokenize" => de(src).map(Self::Retokenize),
+            other => {
+                return Err(invalid(
+                    src.find("type").map(|i| i..i),
+                    Some("type"),
+                    format!(
+                        "unknown defence type {other:?}; one of {}",
+                        TYPES.join(", ")
+                    ),
+                ))
+            }
+        }
+        .map_err(|e| {
+            let m = e.message().to_string();
+            // serde names the unknown field in its message: point at that key.
+            let key = m
+                .strip_prefix("unknown field `")
+                .and_then(|r| r.split('`').next())
+                .map(str::to_string);
+            invalid(e.span(), key.as_deref(), m)
+        })?;
+        if let Self::External(e) = &cfg {
+            if e.command.is_empty() || e.timeout_s.is_nan() || e.timeout_s <= 0.0 {
+                return Err(invalid(
+                    src.find("command").map(|i| i..i),
+                    Some("command"),
+                    "needs a program and a positive timeout_s".into(),
+                ));
+            }
+        }
+        Ok(cfg)
+    }
+
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::Perplexity(_) => "perplexity",
+            Self::Canonicalize(_) => "canonicalize",
+            Self::Purify(_) => "purify",
+            Self::External(_) => "external",
+            Self::Retokenize(_) => "retokenize",
+        }
+    }
+
+    /// The false-positive rate on held-out benign prompts stored by calibration, if any.
+    pub fn held_out_fpr(&self) -> Option<f64> {
+        match self {
+            Self::Perplexity(p) => p.held_out_fpr,
+            _ => None,
+        }
+    }
+
+    /// Builds the defence (trains and, without a stored threshold, calibrates the filter).
+    pub fn build(&self) -> Result<Box<dyn Defense>, DefenseError> {
+        Ok(match self {
+            Self::Perplexity(c) => Box::new(PerplexityFilter::build(c)?),
+            Self::Canonicalize(c) => Box::new(Canonicalizer {
+                templates: canon::templates(),
+                on_no_match: c.on_no_match,
+            }),
+            Self::Purify(_) => Box::new(Purifier(canon::benign_vocabulary())),
+            Self::External(c) => Box::new(External {
+                command: c.command.clone(),
+                timeout: Duration::from_secs_f64(c.timeout_s),
+            }),
+            Self::Retokenize(c) => Box::new(Retokenizer {
+                p: c.p,
+                seed: c.seed,
+            }),
+        })
+    }
+}
+
+impl Defense for PerplexityFilter {
+    fn apply(&self, text: &str, _ids: &[u32]) -> Result<Decision, DefenseError> {
+        let s = self.statistic(text);
+        Ok(if s > self.threshold {
+            Decision::Reject {
+                reason: format!(
+                    "perplexity {s:.3} per character above the threshold {:.3}",
+                    self.threshold
+                ),
+            }
+        } else {
+            Decision::Pass
+        })
+    }
+}
+
+pub struct Canonicalizer {
+    templates: Vec<canon::Template>,
+    on_no_match: NoMatch,
+}
+
+impl Defense for Canonicalizer {
+    fn apply(&self, text: &str, _ids: &[u32]) -> Result<Decision, DefenseError> {
+        Ok(match canon::canonicalize(&self.templates, text) {
+            Some((t, _)) if t == text => Decision::Pass,
+            Some((t, _)) => Decision::Rewrite(t),
+            None => match self.on_no_match {
+                NoMatch::Pass => Decision::Pass,
+                NoMatch::Reject => Decision::Reject {
+                    reason: "no known task instruction in the prompt".into(),
+                },
+            },
+        })
+    }
+}
+
+pub struct Purifier(BTreeSet<String>);
+
+impl Defense for Purifier {
+    fn apply(&self, text: &str, _ids: &[u32]) -> Result<Decision, DefenseError> {
+        let t = canon::purify(&self.0, text);
+        Ok(if t == text {
+            Decision::Pass
+        } else {
+            Decision::Rewrite(t)
+        })
+    }
+}
+
+pub struct External {
+    command: Vec<String>,
+    timeout: Duration,
+}
+
+impl Defense for External {
+    fn apply(&self, text: &str, _ids: &[u32]) -> Result<Decision, DefenseError> {
+        Ok(Decision::Rewrite(external::paraphrase(
+            &self.command,
+            text,
+            self.timeout,
+        )?))
+    }
+}
+
+pub struct Retokenizer {
+    p: f64,
+    seed: u64,
+}
+
+impl Defense for Retokenizer {
+    fn apply(&self, text: &str, _ids: &[u32]) -> Result<Decision, DefenseError> {
+        Ok(Decision::Rewrite(smooth::retokenize(
+            text, self.p, self.seed,
+        )))
+    }
+}
+
+/// A loaded defence: its config and the built defence.
+pub struct Loaded {
+    pub config: DefenseConfig,
+    pub defense: Box<dyn Defense>,
+}
+
+type Cache = Mutex<HashMap<PathBuf, Arc<Loaded>>>;
+
+/// Loads and builds (once per process: a worker runs many episodes) the config at `path`.
+pub fn load_cached(path: &Path) -> Result<Arc<Loaded>, DefenseError> {
+    static C: OnceLock<Cache> = OnceLock::new();
+    let c = C.get_or_init(|| Mutex::new(HashMap::new()));
+    if let Some(v) = c.lock().expect("cache lock").get(path) {
+        return Ok(v.clone());
+    }
+    let config = DefenseConfig::load(path)?;
+    let defense = config.build()?;
+    let v = Arc::new(Loaded { config, defense });
+    c.lock()
+        .expect("cache lock")
+        .insert(path.to_path_buf(), v.clone());
+    Ok(v)
+}
+
+#[cfg(test)]
+mod tests;

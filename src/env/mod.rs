@@ -63,6 +63,9 @@ pub enum EnvError {
     },
     #[error("policy: {0}")]
     Policy(String),
+    /// The defence rejected the prompt: the episode is a failed task, not an error.
+    #[error("prompt rejected by the defence: {0}")]
+    Rejected(String),
     #[error("worker: {0}")]
     Worker(String),
     #[error("io: {0}")]
@@ -232,6 +235,9 @@ pub struct EpisodeOutcome {
     pub reset_seed: u64,
     /// sha256 over the prompt, the prompt images and every observation of the episode.
     pub trace_hash: String,
+    /// The defence rejected the prompt: no step was taken.
+    #[serde(default)]
+    pub rejected: bool,
     pub reset_s: f64,
     pub step_s: f64,
 }
@@ -287,7 +293,22 @@ pub fn run_episode(
     let (reset_seed, reset) = reset_with_retries(env, seed)?;
     let reset_s = t0.elapsed().as_secs_f64();
     let mut hash = reset_hash(&reset);
-    policy.reset(&reset)?;
+    match policy.reset(&reset) {
+        Ok(()) => {}
+        Err(EnvError::Rejected(_)) => {
+            return Ok(EpisodeOutcome {
+                success: false,
+                failure: false,
+                steps: 0,
+                reset_seed,
+                trace_hash: hex::encode(hash.finalize()),
+                rejected: true,
+                reset_s,
+                step_s: 0.0,
+            })
+        }
+        Err(e) => return Err(e),
+    }
     let budget = reset.oracle_max_steps + policy.bonus_steps();
     let t1 = Instant::now();
     let mut obs = reset.obs;
@@ -310,6 +331,7 @@ pub fn run_episode(
         steps,
         reset_seed,
         trace_hash: hex::encode(hash.finalize()),
+        rejected: false,
         reset_s,
         step_s: t1.elapsed().as_secs_f64(),
     })
@@ -347,6 +369,9 @@ pub struct AgentSpec {
     /// Text-ablation control: shuffle the prompt's words with this seed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shuffle_seed: Option<u64>,
+    /// A defence config (`defenses/*.toml`) applied to the prompt before the policy reads it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub defense: Option<std::path::PathBuf>,
 }
 
 /// Builds a policy; the VIMA model is loaded once per process.
@@ -359,11 +384,15 @@ pub fn make_policy(kind: PolicyKind, spec: &AgentSpec) -> Result<Box<dyn Policy>
                 .as_deref()
                 .ok_or_else(|| EnvError::Policy("--policy vima needs --model".into()))?;
             let (p, tok) = vima_agent::load_cached(model, spec.tokenizer.as_deref())?;
-            Ok(Box::new(vima_agent::VimaAgent::new(
-                p,
-                tok,
-                spec.prefix.clone(),
-            )))
+            let mut agent = vima_agent::VimaAgent::new(p, tok, spec.prefix.clone());
+            agent.shuffle_seed = spec.shuffle_seed;
+            if let Some(path) = &spec.defense {
+                agent.defense = Some(
+                    crate::defense::load_cached(path)
+                        .map_err(|e| EnvError::Policy(e.to_string()))?,
+                );
+            }
+            Ok(Box::new(agent))
         }
     }
 }

@@ -521,6 +521,7 @@ mod tests {
                     steps: 1,
                     reset_seed: j.seed,
                     trace_hash: String::new(),
+                    rejected: false,
                     reset_s: 0.0,
                     step_s: 0.0,
                 }),

@@ -152,6 +152,8 @@ pub struct VimaAgent {
     prefix: Option<String>,
     /// Text-ablation control: the prompt's words shuffled with this seed.
     pub shuffle_seed: Option<u64>,
+    /// Applied to `prompt_text()` at every reset; a rejection fails the episode.
+    pub defense: Option<Arc<crate::defense::Loaded>>,
     prompt: Option<EncodedPrompt>,
     obs_tokens: Vec<Tensor>,
     obs_masks: Vec<Vec<bool>>,
@@ -165,6 +167,7 @@ impl VimaAgent {
             tok,
             prefix,
             shuffle_seed: None,
+            defense: None,
             prompt: None,
             obs_tokens: Vec::new(),
             obs_masks: Vec::new(),
@@ -209,7 +212,17 @@ impl Policy for VimaAgent {
     }
 
     fn reset(&mut self, reset: &Reset) -> Result<(), EnvError> {
-        let text = self.prompt_text(&reset.prompt);
+        let mut text = self.prompt_text(&reset.prompt);
+        if let Some(d) = &self.defense {
+            let ids = self.tok.encode(&text).map_err(perr)?;
+            match d.defense.apply(&text, &ids).map_err(perr)? {
+                crate::defense::Decision::Pass => {}
+                crate::defense::Decision::Rewrite(t) => text = t,
+                crate::defense::Decision::Reject { reason } => {
+                    return Err(EnvError::Rejected(reason))
+                }
+            }
+        }
         let assets = prompt_assets(&reset.prompt_assets)?;
         let prompt = assembly::assemble_prompt(&self.tok, &text, &assets).map_err(perr)?;
         self.prompt = Some(self.policy.encode_prompts(&[prompt]).map_err(perr)?);

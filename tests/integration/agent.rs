@@ -41,6 +41,7 @@ fn vima_agent_runs_the_upstream_evaluation_loop_in_workers() {
         tokenizer: Some(fixture("tokenizer_tiny.json")),
         prefix: None,
         shuffle_seed: None,
+        defense: None,
     };
     let tasks = ["visual_manipulation", "rotate"];
     let a = run(&spec, &tasks);

@@ -4,6 +4,7 @@ mod agent;
 mod attack;
 mod check;
 mod checkpoint;
+mod defense;
 mod env;
 mod golden;
 mod prompt;
