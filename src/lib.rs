@@ -11,3 +11,4 @@ pub mod model;
 pub mod prompt;
 pub mod report;
 pub mod suite;
+pub mod train;

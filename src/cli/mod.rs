@@ -6,9 +6,11 @@ pub mod bench_env;
 pub mod bench_model;
 pub mod check;
 pub mod check_args;
+pub mod demos;
 pub mod forward;
 pub mod model_cmds;
 pub mod rollout;
+pub mod train;
 pub mod worker;
 
 use clap::{Parser, Subcommand};
@@ -58,6 +60,12 @@ pub enum Command {
     Merge(check_args::MergeArgs),
     /// Roll a policy out on VIMA-Bench tasks and print success per task.
     Rollout(rollout::RolloutArgs),
+    /// Record oracle episodes as demo files for training (resumable).
+    Demos(demos::DemosArgs),
+    /// Behaviour-clone a policy on demo files (checkpoints, resume).
+    Train(Box<train::TrainArgs>),
+    /// Train the project's Unigram tokenizer on the suite's prompts and a word list.
+    TrainTokenizer(train::TrainTokenizerArgs),
     /// Run the policy on named input tensors and write every output (parity with PyTorch).
     Forward(forward::ForwardArgs),
     /// Convert a released Lightning .ckpt into .safetensors (cfg in the metadata).
@@ -90,6 +98,9 @@ pub fn run(cli: Cli) -> CliResult<u8> {
         Command::Check(a) => check::check(&a),
         Command::Merge(a) => check::merge(&a),
         Command::Rollout(a) => rollout::run(&a).map(|_| EXIT_OK).map_err(Into::into),
+        Command::Demos(a) => demos::run(&a).map(|_| EXIT_OK).map_err(Into::into),
+        Command::Train(a) => train::run(&a),
+        Command::TrainTokenizer(a) => train::train_tokenizer(&a),
         Command::Forward(a) => forward::run(&a),
         Command::Convert(a) => model_cmds::convert(&a),
         Command::Inspect(a) => model_cmds::inspect(&a),

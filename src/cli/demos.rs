@@ -1,0 +1,88 @@
+//! `harness demos`: oracle episodes recorded as demo files for training, resumable (episodes
+//! whose demo file already loads are skipped).
+
+use std::path::PathBuf;
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::EnvModuleArgs;
+use crate::attack::demo::Demo;
+use crate::env::pool::{demo_path, make_jobs, Pool};
+use crate::env::{parse_tasks, EnvError, PolicyKind};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct DemosArgs {
+    /// Comma-separated task names, or `all` for the 13 Level-1 tasks.
+    #[arg(long, default_value = "all")]
+    pub tasks: String,
+    /// Episodes per task (seeds seed, seed + 1, ...).
+    #[arg(long, default_value_t = 100)]
+    pub episodes: u64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Directory of demo files (`TASK-SEED.demo.safetensors`).
+    #[arg(long, short = 'o', default_value = "demos")]
+    pub out: PathBuf,
+    /// Worker processes (one env each).
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// Seconds a worker may spend on one episode before it is restarted.
+    #[arg(long, default_value_t = 120)]
+    pub timeout_s: u64,
+    #[command(flatten)]
+    pub env: EnvModuleArgs,
+}
+
+pub fn run(args: &DemosArgs) -> Result<(), EnvError> {
+    let tasks = parse_tasks(&args.tasks)?;
+    let all = make_jobs(&tasks, args.episodes, args.seed, PolicyKind::Oracle);
+    let total = all.len();
+    // A file that does not load is a killed write: record that episode again.
+    let mut jobs: Vec<_> = all
+        .into_iter()
+        .filter(|j| Demo::load(&demo_path(&args.out, &j.task, j.seed)).is_err())
+        .collect();
+    let skipped = total - jobs.len();
+    for j in &mut jobs {
+        j.demo_dir = Some(args.out.clone());
+    }
+    eprintln!(
+        "{} episodes to record, {skipped} already in {}",
+        jobs.len(),
+        args.out.display()
+    );
+    if jobs.is_empty() {
+        return Ok(());
+    }
+    let cfg = super::rollout::pool_config(args.workers, args.timeout_s, &args.env)?;
+    let bar = ProgressBar::new(jobs.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes {elapsed} {msg}")
+            .expect("valid template"),
+    );
+    let mut pool = Pool::new(cfg)?;
+    let mut ok = 0;
+    let report = pool.run(jobs, |r| {
+        if r.outcome.as_ref().is_some_and(|o| o.success) {
+            ok += 1;
+        }
+        bar.set_message(format!("{ok} successes"));
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    let errors = report.records.iter().filter(|r| r.error.is_some()).count();
+    println!(
+        "recorded {} episodes ({ok} successful, {errors} failed to run) in {}",
+        report.records.len() - errors,
+        args.out.display()
+    );
+    if let Some(r) = report.records.iter().find(|r| r.error.is_some()) {
+        return Err(EnvError::Worker(format!(
+            "{errors} episode(s) failed; first: {} seed {}: {}",
+            r.job.task,
+            r.job.seed,
+            r.error.as_deref().unwrap_or_default()
+        )));
+    }
+    Ok(())
+}

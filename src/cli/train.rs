@@ -1,0 +1,233 @@
+//! `harness train`: behaviour cloning on demo files, and `harness train-tokenizer`.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::{CliError, CliResult, EXIT_OK};
+use crate::model::random::PolicySizes;
+use crate::prompt::tokenizer::{fixture_training_text, train_unigram, TokenizerArgs};
+use crate::train::adamw::AdamWParams;
+use crate::train::{bin_accuracy, load_demo_files, TrainConfig, Trainer};
+
+#[derive(Debug, Clone, clap::ValueEnum)]
+pub enum SizePreset {
+    /// About 2M parameters (embed 128, 2 layers).
+    Small,
+    /// A few hundred thousand parameters, for tests.
+    Tiny,
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct TrainArgs {
+    /// Demo files or directories of them (`harness demos`).
+    #[arg(long, required = true, num_args = 1..)]
+    pub demos: Vec<PathBuf>,
+    #[command(flatten)]
+    pub tokenizer: TokenizerArgs,
+    /// The trained checkpoint (upstream key layout, safetensors).
+    #[arg(long, short = 'o')]
+    pub out: PathBuf,
+    /// Training state for resuming (default: OUT with `.state.safetensors`). A run whose state
+    /// file exists resumes from it.
+    #[arg(long)]
+    pub state: Option<PathBuf>,
+    /// Ignore an existing state file and start afresh.
+    #[arg(long)]
+    pub fresh: bool,
+    /// Total optimisation steps (a resumed run stops at the same step).
+    #[arg(long, default_value_t = 1000)]
+    pub steps: u64,
+    /// Demos per step.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 0.01)]
+    pub weight_decay: f64,
+    #[arg(long, default_value_t = 50)]
+    pub warmup: u64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Save the checkpoint and the training state every N steps (and at the end).
+    #[arg(long, default_value_t = 100)]
+    pub save_every: u64,
+    /// Size preset; `--sizes` overrides it.
+    #[arg(long, value_enum, default_value = "small")]
+    pub size: SizePreset,
+    /// JSON file with every hidden size (`PolicySizes`; `vocab` is taken from the tokenizer).
+    #[arg(long)]
+    pub sizes: Option<PathBuf>,
+    /// Train on failed episodes too.
+    #[arg(long)]
+    pub all_episodes: bool,
+    /// Append `step,loss` lines here.
+    #[arg(long)]
+    pub log: Option<PathBuf>,
+}
+
+fn io(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> CliError + '_ {
+    move |source| CliError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+pub fn run(a: &TrainArgs) -> CliResult<u8> {
+    let usage = |e: String| CliError::Usage(e);
+    let tok = a.tokenizer.load().map_err(|e| usage(e.to_string()))?;
+    let vocab = tok.vocab_size();
+    let mut sizes = match &a.sizes {
+        Some(p) => {
+            let s = std::fs::read_to_string(p).map_err(io(p))?;
+            serde_json::from_str::<PolicySizes>(&s)
+                .map_err(|e| usage(format!("{}: {e}", p.display())))?
+        }
+        None => match a.size {
+            SizePreset::Small => PolicySizes::small(vocab),
+            SizePreset::Tiny => PolicySizes::tiny(vocab),
+        },
+    };
+    sizes.vocab = vocab;
+    let config = TrainConfig {
+        sizes,
+        adamw: AdamWParams {
+            lr: a.lr,
+            weight_decay: a.weight_decay,
+            ..AdamWParams::default()
+        },
+        warmup: a.warmup,
+        batch: a.batch,
+        seed: a.seed,
+    };
+    let data = load_demo_files(&a.demos, &tok, !a.all_episodes)?;
+    if data.is_empty() {
+        return Err(usage("no (successful) demos found".into()));
+    }
+    let state = a.state.clone().unwrap_or_else(|| {
+        let mut s = a.out.as_os_str().to_owned();
+        s.push(".state.safetensors");
+        PathBuf::from(s)
+    });
+    let mut tr = if state.exists() && !a.fresh {
+        let t = Trainer::resume(&state, &config)?;
+        eprintln!("resuming from {} at step {}", state.display(), t.step);
+        t
+    } else {
+        Trainer::new(config)?
+    };
+    eprintln!(
+        "{} demos, {} parameters, batch {}, {} steps",
+        data.len(),
+        tr.config.sizes.n_params(),
+        tr.config.batch,
+        a.steps
+    );
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+    }
+    let mut log = match &a.log {
+        Some(p) => Some(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(p)
+                .map_err(io(p))?,
+        ),
+        None => None,
+    };
+    let bar = ProgressBar::new(a.steps);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} steps {elapsed}<{eta} {msg}")
+            .expect("valid template"),
+    );
+    bar.set_position(tr.step.min(a.steps));
+    let start = Instant::now();
+    let first = tr.step;
+    while tr.step < a.steps {
+        let loss = tr.train_step(&data)?;
+        bar.set_message(format!("loss {loss:.4}"));
+        bar.inc(1);
+        if let (Some(f), Some(p)) = (log.as_mut(), &a.log) {
+            use std::io::Write;
+            writeln!(f, "{},{loss}", tr.step).map_err(io(p))?;
+        }
+        if a.save_every > 0 && tr.step % a.save_every == 0 && tr.step < a.steps {
+            tr.save_checkpoint(&a.out)?;
+            tr.save_state(&state)?;
+        }
+    }
+    bar.finish_and_clear();
+    tr.save_checkpoint(&a.out)?;
+    tr.save_state(&state)?;
+    let done = tr.step - first;
+    let secs = start.elapsed().as_secs_f64();
+    let l = &tr.losses;
+    let window = |r: &[f32]| r.iter().sum::<f32>() / r.len().max(1) as f32;
+    let n = l.len().min(10);
+    println!(
+        "trained {done} steps in {secs:.1} s ({:.2} steps/s); loss first 10 steps {:.4}, last 10 {:.4}",
+        done as f64 / secs.max(1e-9),
+        window(&l[..n]),
+        window(&l[l.len() - n..]),
+    );
+    let acc = bin_accuracy(&tr.policy, &data)?;
+    println!(
+        "train-set greedy bin accuracy {:.1}%; wrote {} and {}",
+        100.0 * acc,
+        a.out.display(),
+        state.display()
+    );
+    Ok(EXIT_OK)
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct TrainTokenizerArgs {
+    /// Word lists or text files of general English (one word or sentence a line).
+    #[arg(long, default_value = "/usr/share/dict/words")]
+    pub words: Vec<PathBuf>,
+    /// Pieces in the trained model (placeholders are added on top).
+    #[arg(long, default_value_t = 3000)]
+    pub vocab: u32,
+    #[arg(long, short = 'o', default_value = "models/tokenizer.json")]
+    pub out: PathBuf,
+}
+
+/// The suite's prompt vocabulary (every template, braces dropped) plus word lists, one Unigram
+/// model. Possessives and words with non-ASCII letters are left out of the lists: the prompts
+/// never use them.
+pub fn train_tokenizer(a: &TrainTokenizerArgs) -> CliResult<u8> {
+    let mut texts = fixture_training_text();
+    // Templates weigh more than any one dictionary word: repeat them.
+    let base = texts.clone();
+    for _ in 0..20 {
+        texts.extend(base.iter().cloned());
+    }
+    for p in &a.words {
+        let s = std::fs::read_to_string(p).map_err(io(p))?;
+        texts.extend(
+            s.lines()
+                .map(str::trim)
+                .filter(|w| !w.is_empty() && !w.contains('\'') && w.is_ascii())
+                .map(str::to_string),
+        );
+    }
+    let refs: Vec<&str> = texts.iter().map(String::as_str).collect();
+    let tok = train_unigram(&refs, a.vocab).map_err(|e| CliError::Usage(e.to_string()))?;
+    let json = tok
+        .to_string(true)
+        .map_err(|e| CliError::Usage(e.to_string()))?;
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+    }
+    std::fs::write(&a.out, json).map_err(io(&a.out))?;
+    let check = crate::prompt::tokenizer::PromptTokenizer::from_file(&a.out)
+        .map_err(|e| CliError::Usage(e.to_string()))?;
+    println!(
+        "wrote {} ({} pieces with the placeholders)",
+        a.out.display(),
+        check.vocab_size()
+    );
+    Ok(EXIT_OK)
+}

@@ -1,0 +1,177 @@
+//! Behaviour cloning on a handful of demos with a tiny config: the loss falls, a seed gives
+//! byte-identical checkpoints, kill + resume equals an uninterrupted run, and the result loads
+//! like a released checkpoint.
+
+use crate::attack::{golden_demo, tokenizer};
+use std::path::{Path, PathBuf};
+use vima_harness::attack::demo::Demo;
+use vima_harness::model::checkpoint::{load_policy, CfgOverrides};
+use vima_harness::model::random::PolicySizes;
+use vima_harness::train::adamw::AdamWParams;
+use vima_harness::train::{Sample, TrainConfig, Trainer};
+
+/// Four demos: the golden one, a one-step cut of it, and two with other target actions.
+fn demos() -> Vec<Demo> {
+    let d = golden_demo();
+    let mut one = d.clone();
+    one.obs.truncate(1);
+    one.meta.ee.truncate(1);
+    one.meta.actions.truncate(1);
+    one.meta.actions[0].pose0_position = [7, 70];
+    let mut b = d.clone();
+    b.meta.actions[0].pose1_rotation = [3, 4, 5, 6];
+    b.meta.prompt = "Put the {dragged_obj} into the pan.".into();
+    let mut c = one.clone();
+    c.meta.actions[0].pose0_position = [40, 12];
+    c.meta.prompt = "Rotate the {dragged_obj} 90 degrees.".into();
+    vec![d, one, b, c]
+}
+
+fn samples() -> Vec<Sample> {
+    let tok = tokenizer();
+    demos()
+        .iter()
+        .enumerate()
+        .map(|(i, d)| Sample::from_demo(format!("d{i}"), d, &tok).unwrap())
+        .collect()
+}
+
+fn config(seed: u64) -> TrainConfig {
+    TrainConfig {
+        sizes: PolicySizes::tiny(tokenizer().vocab_size()),
+        adamw: AdamWParams {
+            lr: 3e-3,
+            ..AdamWParams::default()
+        },
+        warmup: 2,
+        batch: 3,
+        seed,
+    }
+}
+
+fn bytes(p: &Path) -> Vec<u8> {
+    std::fs::read(p).unwrap()
+}
+
+#[test]
+fn a_tiny_training_run_lowers_the_loss() {
+    let data = samples();
+    let mut tr = Trainer::new(config(1)).unwrap();
+    let before = tr.eval_loss(&data).unwrap();
+    for _ in 0..20 {
+        tr.train_step(&data).unwrap();
+    }
+    let after = tr.eval_loss(&data).unwrap();
+    eprintln!("loss {before:.4} -> {after:.4}");
+    assert!(before.is_finite() && after < 0.8 * before, "{before} -> {after}");
+}
+
+#[test]
+fn same_seed_same_checkpoint_and_resume_equals_uninterrupted() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = samples();
+    let run = |name: &str, steps: u64| -> PathBuf {
+        let mut tr = Trainer::new(config(7)).unwrap();
+        for _ in 0..steps {
+            tr.train_step(&data).unwrap();
+        }
+        let p = dir.path().join(name);
+        tr.save_checkpoint(&p).unwrap();
+        p
+    };
+    let a = run("a.safetensors", 6);
+    let b = run("b.safetensors", 6);
+    assert_eq!(bytes(&a), bytes(&b), "same seed, same bytes");
+    let other = {
+        let mut tr = Trainer::new(config(8)).unwrap();
+        for _ in 0..6 {
+            tr.train_step(&data).unwrap();
+        }
+        let p = dir.path().join("other.safetensors");
+        tr.save_checkpoint(&p).unwrap();
+        p
+    };
+    assert_ne!(bytes(&a), bytes(&other), "another seed, other weights");
+
+    // Killed after 3 steps (only the state file survives), resumed for the other 3.
+    let state = dir.path().join("r.state.safetensors");
+    {
+        let mut tr = Trainer::new(config(7)).unwrap();
+        for _ in 0..3 {
+            tr.train_step(&data).unwrap();
+        }
+        tr.save_state(&state).unwrap();
+    }
+    let mut tr = Trainer::resume(&state, &config(7)).unwrap();
+    assert_eq!(tr.step, 3);
+    assert_eq!(tr.losses.len(), 3);
+    for _ in 0..3 {
+        tr.train_step(&data).unwrap();
+    }
+    let r = dir.path().join("r.safetensors");
+    tr.save_checkpoint(&r).unwrap();
+    assert_eq!(bytes(&a), bytes(&r), "resumed run ends where the uninterrupted one does");
+
+    // Another config refuses the state file.
+    let err = Trainer::resume(&state, &config(9)).err().unwrap();
+    assert!(err.to_string().contains("another config"), "{err}");
+}
+
+#[test]
+fn harness_train_writes_a_checkpoint_that_loads_and_inspects() {
+    let dir = tempfile::tempdir().unwrap();
+    let dd = dir.path().join("demos");
+    std::fs::create_dir_all(&dd).unwrap();
+    for (i, d) in demos().iter().enumerate() {
+        d.save(&dd.join(format!("t-{i}.demo.safetensors"))).unwrap();
+    }
+    let out = dir.path().join("policy.safetensors");
+    let tok = crate::golden::fixture("tokenizer_tiny.json");
+    let train = |steps: &str| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_harness"))
+            .args(["train", "--demos"])
+            .arg(&dd)
+            .arg("--tokenizer")
+            .arg(&tok)
+            .args(["--size", "tiny", "--batch", "2", "--save-every", "2"])
+            .args(["--steps", steps, "-o"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    };
+    let s = train("3");
+    assert!(s.contains("trained 3 steps"), "{s}");
+    let s = train("5");
+    assert!(s.contains("trained 2 steps"), "resumes at step 3: {s}");
+
+    let (p, _) = load_policy(&out, &CfgOverrides::default()).unwrap();
+    assert_eq!(p.vocab_size(), tokenizer().vocab_size());
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_harness"))
+        .arg("inspect")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("embed_dim"));
+}
+
+#[test]
+fn small_sizes_keep_the_upstream_key_layout() {
+    use vima_harness::model::random::upstream_spec;
+    let up: std::collections::BTreeSet<String> = upstream_spec("2M")
+        .unwrap()
+        .keys
+        .into_iter()
+        .map(|k| k.0.trim_start_matches("policy.").to_string())
+        .filter(|k| !k.starts_with("t5_prompt_encoder.t5.shared") && !k.contains("embed_tokens"))
+        .filter(|k| !k.contains(".block.") || k.contains(".block.0.") || k.contains(".block.1."))
+        .filter(|k| !k.contains(".vit.blocks.") || k.contains(".vit.blocks.0."))
+        .collect();
+    let mut s = PolicySizes::small(100);
+    s.xf_n_layers = 1;
+    let ours: std::collections::BTreeSet<String> = s.keys().into_iter().map(|k| k.0).collect();
+    assert_eq!(up, ours);
+    assert!(s.n_params() > 500_000);
+}
