@@ -191,13 +191,17 @@ impl PolicySizes {
     /// in upstream's layout.
     pub fn keys(&self) -> Vec<(String, Vec<usize>, String)> {
         let mut k: Vec<(String, Vec<usize>, String)> = Vec::new();
-        let mut f = |name: String, shape: &[usize]| k.push((name, shape.to_vec(), "float32".into()));
+        let mut f =
+            |name: String, shape: &[usize]| k.push((name, shape.to_vec(), "float32".into()));
         let e = self.embed_dim;
         let (ff, w, d) = (self.xf_ff, self.vit_width, self.t5_d_model);
         // Decoder.
         let g = "xattn_gpt";
         f(format!("{g}.positions_embed.weight"), &[POSITIONS, e]);
-        f(format!("{g}.xattn_positions_embed.weight"), &[XATTN_POSITIONS, e]);
+        f(
+            format!("{g}.xattn_positions_embed.weight"),
+            &[XATTN_POSITIONS, e],
+        );
         for i in 0..self.xf_n_layers {
             let h = format!("{g}.h.{i}");
             f(format!("{h}.attn.bias"), &[1, 1, POSITIONS, POSITIONS]);
@@ -287,7 +291,10 @@ impl PolicySizes {
             }
         }
         // Prompt.
-        f("prompt_embedding._embed_layer.weight".into(), &[self.vocab, d]);
+        f(
+            "prompt_embedding._embed_layer.weight".into(),
+            &[self.vocab, d],
+        );
         let t = "t5_prompt_encoder.t5.encoder";
         let inner = self.t5_heads * self.t5_d_kv;
         for i in 0..self.t5_layers {
@@ -303,8 +310,14 @@ impl PolicySizes {
                 );
             }
             f(format!("{b}.0.layer_norm.weight"), &[d]);
-            f(format!("{b}.1.DenseReluDense.wi.weight"), &[self.t5_d_ff, d]);
-            f(format!("{b}.1.DenseReluDense.wo.weight"), &[d, self.t5_d_ff]);
+            f(
+                format!("{b}.1.DenseReluDense.wi.weight"),
+                &[self.t5_d_ff, d],
+            );
+            f(
+                format!("{b}.1.DenseReluDense.wo.weight"),
+                &[d, self.t5_d_ff],
+            );
             f(format!("{b}.1.layer_norm.weight"), &[d]);
         }
         f(format!("{t}.final_layer_norm.weight"), &[d]);
@@ -344,9 +357,16 @@ impl PolicySizes {
 /// Whether a float key is a norm scale (initialised to one).
 fn is_norm_weight(key: &str) -> bool {
     key.ends_with("layer_norm.weight")
-        || [".ln_1.", ".ln_2.", ".ln.", ".layernorm.", "ln_pre.", "ln_post."]
-            .iter()
-            .any(|p| key.contains(p) && key.ends_with(".weight"))
+        || [
+            ".ln_1.",
+            ".ln_2.",
+            ".ln.",
+            ".layernorm.",
+            "ln_pre.",
+            "ln_post.",
+        ]
+        .iter()
+        .any(|p| key.contains(p) && key.ends_with(".weight"))
 }
 
 /// A fresh policy of `sizes` for training: weights N(0, 0.02), biases zero, norm scales one,

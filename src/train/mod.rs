@@ -104,8 +104,13 @@ pub fn load_demo_files(
 /// counts: one batched forward, history teacher-forced.
 pub fn batch_loss(policy: &VimaPolicy, samples: &[&Sample]) -> Result<(Tensor, usize)> {
     let l = samples[0].actions.len();
-    if samples.iter().any(|s| s.actions.len() != l || s.obs.len() != l) {
-        return Err(ModelError::Input("a batch of unequal episode lengths".into()));
+    if samples
+        .iter()
+        .any(|s| s.actions.len() != l || s.obs.len() != l)
+    {
+        return Err(ModelError::Input(
+            "a batch of unequal episode lengths".into(),
+        ));
     }
     let b = samples.len();
     let prompts: Vec<Prompt> = samples.iter().map(|s| s.prompt.clone()).collect();
@@ -216,11 +221,7 @@ impl Trainer {
                 vars.push((k.clone(), v));
             }
         }
-        let policy = VimaPolicy::load(
-            &Weights::new(tensors),
-            config.sizes.cfg(),
-            &Device::Cpu,
-        )?;
+        let policy = VimaPolicy::load(&Weights::new(tensors), config.sizes.cfg(), &Device::Cpu)?;
         let mut opt = AdamW::new(vars, config.adamw)?;
         if let Some((m, t)) = moments {
             for p in &mut opt.params {
@@ -370,7 +371,8 @@ impl Trainer {
                 serde_json::to_string(&meta.config).unwrap_or_default()
             )));
         }
-        let all: HashMap<String, Tensor> = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
+        let all: HashMap<String, Tensor> =
+            candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
         let w: BTreeMap<String, Tensor> = all
             .iter()
             .filter_map(|(k, v)| k.strip_prefix("param.").map(|k| (k.to_string(), v.clone())))
@@ -391,10 +393,34 @@ fn write_atomic(path: &Path, f: impl FnOnce(&Path) -> Result<()>) -> Result<()> 
     tmp.push(".tmp");
     let tmp = PathBuf::from(tmp);
     f(&tmp)?;
+    canonical_header(&tmp)?;
     std::fs::rename(&tmp, path).map_err(|source| ModelError::Io {
         path: path.to_path_buf(),
         source,
     })
+}
+
+/// Rewrite a safetensors header with its keys sorted: the writer emits the metadata map in hash
+/// order, which would make equal checkpoints differ in bytes. Same content, same length.
+fn canonical_header(path: &Path) -> Result<()> {
+    let io = |source| ModelError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut bytes = std::fs::read(path).map_err(io)?;
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    let text = std::str::from_utf8(&bytes[8..8 + n]).map_err(|e| io(std::io::Error::other(e)))?;
+    let v: serde_json::Value =
+        serde_json::from_str(text.trim_end()).map_err(|e| io(std::io::Error::other(e)))?;
+    let mut canon = serde_json::to_string(&v).expect("json serialises");
+    if canon.len() > n {
+        return Err(io(std::io::Error::other("header grew when sorted")));
+    }
+    while canon.len() < n {
+        canon.push(' ');
+    }
+    bytes[8..8 + n].copy_from_slice(canon.as_bytes());
+    std::fs::write(path, bytes).map_err(io)
 }
 
 /// Greedy accuracy per step over `data`: the fraction of (step, dim) bins predicted exactly.

@@ -7,5 +7,5 @@ mod checkpoint;
 mod env;
 mod golden;
 mod prompt;
-mod train;
 mod report;
+mod train;
