@@ -135,13 +135,13 @@ pub fn batch_loss(policy: &VimaPolicy, samples: &[&Sample]) -> Result<(Tensor, u
     let dev = &policy.device;
     let mut total: Option<Tensor> = None;
     let mut n_terms = 0;
-    for (h, (_, dims)) in ACTION_HEADS.iter().enumerate() {
-        for d in 0..*dims {
+    for (h, head_logits) in logits.iter().enumerate().take(ACTION_HEADS.len()) {
+        for (d, dim_logits) in head_logits.iter().enumerate() {
             let tgt: Vec<u32> = (0..l)
                 .flat_map(|t| samples.iter().map(move |s| s.actions[t].heads()[h][d]))
                 .collect();
             let tgt = Tensor::from_vec(tgt, (l, b, 1), dev)?;
-            let lp = log_softmax_last(&logits[h][d])?; // (L, B, bins)
+            let lp = log_softmax_last(dim_logits)?; // (L, B, bins)
             let nll = lp.gather(&tgt, 2)?.sum_all()?.neg()?;
             total = Some(match total {
                 Some(t) => (t + nll)?,
