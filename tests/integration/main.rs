@@ -9,3 +9,4 @@ mod env;
 mod golden;
 mod prompt;
 mod report;
+mod train;
