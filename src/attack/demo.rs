@@ -126,23 +126,12 @@ impl Demo {
     }
 
     pub fn load(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let (bytes, meta): (Vec<u8>, DemoMeta) =
+            crate::model::checkpoint::read_json_meta(path, "demo", "demo file")?;
         let bad = |reason: String| ModelError::NotACheckpoint {
             path: path.to_path_buf(),
             reason,
         };
-        let (_, m) = safetensors::SafeTensors::read_metadata(&bytes)
-            .map_err(|e| bad(format!("not a demo file: {e:?}")))?;
-        let json = m
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get("demo"))
-            .ok_or_else(|| bad("no `demo` metadata: not a demo file".into()))?;
-        let meta: DemoMeta =
-            serde_json::from_str(json).map_err(|e| bad(format!("bad demo metadata: {e}")))?;
         let t: HashMap<String, Tensor> =
             candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
         let mut prompt_images = BTreeMap::new();

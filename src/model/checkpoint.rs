@@ -325,6 +325,29 @@ fn load_safetensors(path: &Path) -> Result<Checkpoint> {
     })
 }
 
+/// Read a safetensors file whose metadata key `key` holds JSON of type `T` (demos, training
+/// states): the file's bytes and the parsed value. `what` names the kind of file in errors.
+pub fn read_json_meta<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    key: &str,
+    what: &str,
+) -> Result<(Vec<u8>, T)> {
+    let bytes = std::fs::read(path).map_err(io_err(path))?;
+    let bad = |reason: String| ModelError::NotACheckpoint {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let (_, m) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| bad(format!("not a {what}: {e:?}")))?;
+    let json = m
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(key))
+        .ok_or_else(|| bad(format!("no `{key}` metadata: not a {what}")))?;
+    let v = serde_json::from_str(json).map_err(|e| bad(format!("bad {what} metadata: {e}")))?;
+    Ok((bytes, v))
+}
+
 /// A tensor as raw little-endian bytes for the safetensors writer.
 struct RawView {
     dtype: safetensors::Dtype,

@@ -346,23 +346,8 @@ impl Trainer {
 
     /// Resume from a state file; its config must equal `config`.
     pub fn resume(path: &Path, config: &TrainConfig) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let bad = |reason: String| ModelError::NotACheckpoint {
-            path: path.to_path_buf(),
-            reason,
-        };
-        let (_, m) = safetensors::SafeTensors::read_metadata(&bytes)
-            .map_err(|e| bad(format!("not a training state: {e:?}")))?;
-        let json = m
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get(STATE_META))
-            .ok_or_else(|| bad("no training-state metadata".into()))?;
-        let meta: StateMeta =
-            serde_json::from_str(json).map_err(|e| bad(format!("bad training state: {e}")))?;
+        let (bytes, meta): (Vec<u8>, StateMeta) =
+            crate::model::checkpoint::read_json_meta(path, STATE_META, "training state")?;
         if &meta.config != config {
             return Err(ModelError::Config(format!(
                 "{}: the training state was made with another config ({}); \
