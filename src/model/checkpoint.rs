@@ -406,7 +406,26 @@ fn raw_view(t: &Tensor) -> Result<RawView> {
     })
 }
 
-/// Write tensors (with their real shapes) and optional metadata to a safetensors file.
+/// Sort the keys of a serialised safetensors header in place: the writer emits the metadata
+/// map in hash order, which would make equal files differ in bytes. Same content, same length.
+fn canonical_header(bytes: &mut [u8]) -> std::result::Result<(), String> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    let text = std::str::from_utf8(&bytes[8..8 + n]).map_err(|e| e.to_string())?;
+    let v: serde_json::Value = serde_json::from_str(text.trim_end()).map_err(|e| e.to_string())?;
+    let mut canon = serde_json::to_string(&v).expect("json serialises");
+    if canon.len() > n {
+        return Err("header grew when sorted".into());
+    }
+    while canon.len() < n {
+        canon.push(' ');
+    }
+    bytes[8..8 + n].copy_from_slice(canon.as_bytes());
+    Ok(())
+}
+
+/// Write tensors (with their real shapes) and optional metadata to a safetensors file:
+/// byte-identical for equal contents, and atomic (temp file + rename), so a kill never leaves
+/// half a file.
 pub fn write_safetensors(
     path: &Path,
     tensors: &BTreeMap<String, Tensor>,
@@ -418,10 +437,17 @@ pub fn write_safetensors(
         v.shape = t.dims().to_vec();
         views.push((k.clone(), v));
     }
-    safetensors::serialize_to_file(views, metadata, path).map_err(|e| ModelError::Io {
+    let other = |e: String| ModelError::Io {
         path: path.to_path_buf(),
-        source: std::io::Error::other(format!("{e:?}")),
-    })
+        source: std::io::Error::other(e),
+    };
+    let mut bytes = safetensors::serialize(views, metadata).map_err(|e| other(format!("{e:?}")))?;
+    canonical_header(&mut bytes).map_err(other)?;
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, &bytes).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
 }
 
 /// Save a checkpoint as safetensors in the upstream key layout (`policy.` prefix), cfg in the

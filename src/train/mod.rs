@@ -316,9 +316,7 @@ impl Trainer {
 
     /// Write the policy in the upstream key layout.
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
-        write_atomic(path, |tmp| {
-            save_safetensors(tmp, &self.config.sizes.cfg(), &self.weights())
-        })
+        save_safetensors(path, &self.config.sizes.cfg(), &self.weights())
     }
 
     /// Write weights, moments, step and losses so a killed run can resume.
@@ -341,7 +339,7 @@ impl Trainer {
             STATE_META.to_string(),
             serde_json::to_string(&meta).expect("state serialises"),
         );
-        write_atomic(path, |tmp| write_safetensors(tmp, &t, Some(m)))
+        write_safetensors(path, &t, Some(m))
     }
 
     /// Resume from a state file; its config must equal `config`.
@@ -370,42 +368,6 @@ impl Trainer {
             Some((&all, meta.step)),
         )
     }
-}
-
-/// Write through a temporary file and rename, so a kill never leaves half a file.
-fn write_atomic(path: &Path, f: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    f(&tmp)?;
-    canonical_header(&tmp)?;
-    std::fs::rename(&tmp, path).map_err(|source| ModelError::Io {
-        path: path.to_path_buf(),
-        source,
-    })
-}
-
-/// Rewrite a safetensors header with its keys sorted: the writer emits the metadata map in hash
-/// order, which would make equal checkpoints differ in bytes. Same content, same length.
-fn canonical_header(path: &Path) -> Result<()> {
-    let io = |source| ModelError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-    let mut bytes = std::fs::read(path).map_err(io)?;
-    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
-    let text = std::str::from_utf8(&bytes[8..8 + n]).map_err(|e| io(std::io::Error::other(e)))?;
-    let v: serde_json::Value =
-        serde_json::from_str(text.trim_end()).map_err(|e| io(std::io::Error::other(e)))?;
-    let mut canon = serde_json::to_string(&v).expect("json serialises");
-    if canon.len() > n {
-        return Err(io(std::io::Error::other("header grew when sorted")));
-    }
-    while canon.len() < n {
-        canon.push(' ');
-    }
-    bytes[8..8 + n].copy_from_slice(canon.as_bytes());
-    std::fs::write(path, bytes).map_err(io)
 }
 
 /// Greedy accuracy per step over `data`: the fraction of (step, dim) bins predicted exactly.
