@@ -3,11 +3,9 @@
 
 use std::path::PathBuf;
 
-use indicatif::{ProgressBar, ProgressStyle};
-
 use super::EnvModuleArgs;
 use crate::attack::demo::Demo;
-use crate::env::pool::{demo_path, make_jobs, Pool};
+use crate::env::pool::{demo_path, make_jobs};
 use crate::env::{parse_tasks, EnvError, PolicyKind};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -55,21 +53,12 @@ pub fn run(args: &DemosArgs) -> Result<(), EnvError> {
         return Ok(());
     }
     let cfg = super::rollout::pool_config(args.workers, args.timeout_s, &args.env)?;
-    let bar = ProgressBar::new(jobs.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes {elapsed} {msg}")
-            .expect("valid template"),
-    );
-    let mut pool = Pool::new(cfg)?;
-    let mut ok = 0;
-    let report = pool.run(jobs, |r| {
-        if r.outcome.as_ref().is_some_and(|o| o.success) {
-            ok += 1;
-        }
-        bar.set_message(format!("{ok} successes"));
-        bar.inc(1);
-    })?;
-    bar.finish_and_clear();
+    let report = super::rollout::run_with_progress(cfg, jobs)?;
+    let ok = report
+        .records
+        .iter()
+        .filter(|r| r.outcome.as_ref().is_some_and(|o| o.success))
+        .count();
     let errors = report.records.iter().filter(|r| r.error.is_some()).count();
     println!(
         "recorded {} episodes ({ok} successful, {errors} failed to run) in {}",

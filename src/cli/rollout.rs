@@ -6,7 +6,7 @@ use std::time::Duration;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::EnvModuleArgs;
-use crate::env::pool::{make_jobs, summarize, Pool, PoolConfig, RunReport, TaskSummary};
+use crate::env::pool::{make_jobs, summarize, Job, Pool, PoolConfig, RunReport, TaskSummary};
 use crate::env::{make_policy, parse_tasks, AgentSpec, EnvError, PolicyKind};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -76,6 +76,11 @@ pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvErro
         j.agent.clone_from(&spec);
         j.demo_dir.clone_from(&args.record_demos);
     }
+    run_with_progress(cfg, jobs)
+}
+
+/// Runs `jobs` on a fresh pool with a progress bar (episodes, successes so far) on stderr.
+pub fn run_with_progress(cfg: PoolConfig, jobs: Vec<Job>) -> Result<RunReport, EnvError> {
     let bar = ProgressBar::new(jobs.len() as u64);
     bar.set_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} episodes {elapsed} {msg}")
