@@ -48,6 +48,16 @@ pub struct TrainArgs {
     pub weight_decay: f64,
     #[arg(long, default_value_t = 50)]
     pub warmup: u64,
+    /// Cosine-decay the rate to `--min-lr` over the steps after warm-up (else it stays
+    /// constant).
+    #[arg(long)]
+    pub cosine: bool,
+    #[arg(long, default_value_t = 0.0)]
+    pub min_lr: f64,
+    /// Gaussian soft targets of this many bins for the position dims (0: one-hot, as
+    /// upstream).
+    #[arg(long, default_value_t = 0.0)]
+    pub label_sigma: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Save the checkpoint and the training state every N steps (and at the end).
@@ -100,6 +110,13 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
         warmup: a.warmup,
         batch: a.batch,
         seed: a.seed,
+        decay_steps: if a.cosine {
+            a.steps.saturating_sub(a.warmup)
+        } else {
+            0
+        },
+        min_lr: a.min_lr,
+        label_sigma: a.label_sigma,
     };
     let data = load_demo_files(&a.demos, &tok, !a.all_episodes)?;
     if data.is_empty() {

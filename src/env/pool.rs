@@ -221,7 +221,12 @@ impl Worker {
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit());
         // One core per worker: BLAS/OpenMP thread pools would only oversubscribe the CPUs.
-        for k in ["OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"] {
+        for k in [
+            "OPENBLAS_NUM_THREADS",
+            "OMP_NUM_THREADS",
+            "MKL_NUM_THREADS",
+            "RAYON_NUM_THREADS",
+        ] {
             if std::env::var_os(k).is_none() {
                 cmd.env(k, "1");
             }

@@ -371,6 +371,34 @@ fn is_norm_weight(key: &str) -> bool {
 
 /// A fresh policy of `sizes` for training: weights N(0, 0.02), biases zero, norm scales one,
 /// position buffers and the causal mask as upstream. Keys without the `policy.` prefix.
+/// The fan-in of a projection weight, `None` for embedding tables (which keep N(0, 0.02)).
+/// Projections get N(0, 1/fan_in): with 0.02 everywhere the bbox path (MLP, pre-transformer
+/// layer, fusion layer) shrinks positions by ~1e-4 before they reach the decoder, and
+/// behaviour cloning sits at the marginal action distribution for thousands of steps.
+fn fan_in(key: &str, shape: &[usize]) -> Option<usize> {
+    const TABLES: [&str; 8] = [
+        "positions_embed",
+        "cls_token",
+        "pos_embed",
+        "end_effector_encoder",
+        "prompt_embedding",
+        "shared",
+        "embed_tokens",
+        "relative_attention_bias",
+    ];
+    if TABLES.iter().any(|t| key.contains(t)) || shape.len() < 2 {
+        return None;
+    }
+    // GPT Conv1D weights and the ViT output projection are (in, out); the rest is torch's
+    // (out, in[, kh, kw]).
+    let conv1d = key.contains("xattn_gpt.h.") || key.ends_with("vit.projection");
+    Some(if conv1d {
+        shape[0]
+    } else {
+        shape[1..].iter().product()
+    })
+}
+
 pub fn init_weights(sizes: &PolicySizes, seed: u64) -> Result<Weights> {
     let dev = Device::Cpu;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -387,7 +415,11 @@ pub fn init_weights(sizes: &PolicySizes, seed: u64) -> Result<Weights> {
         } else if k.ends_with(".bias") || k.ends_with("_bias") && !k.contains("relative") {
             Tensor::zeros(shape.as_slice(), DType::F32, &dev)?
         } else {
-            Tensor::from_vec(randn_vec(n, 0.02, &mut rng), shape.as_slice(), &dev)?
+            let std = match fan_in(&k, &shape) {
+                Some(f) => 1.0 / (f as f32).sqrt(),
+                None => 0.02,
+            };
+            Tensor::from_vec(randn_vec(n, std, &mut rng), shape.as_slice(), &dev)?
         };
         tensors.insert(k, t);
     }

@@ -92,7 +92,9 @@ impl AdamW {
             let Some(g) = grads.get(p.var.as_tensor()) else {
                 continue;
             };
-            let g = (g * scale)?;
+            // candle leaves a variable's gradient attached to the forward graph (it detaches
+            // every other node's): the moments would then chain every step's graph and leak it.
+            let g = (g.detach() * scale)?;
             p.m = ((&p.m * b1)? + (&g * (1.0 - b1))?)?;
             p.v = ((&p.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let upd = ((&p.m / c1)? / ((&p.v / c2)?.sqrt()? + self.hp.eps)?)?;

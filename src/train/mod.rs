@@ -35,6 +35,34 @@ pub struct TrainConfig {
     /// Demos per step.
     pub batch: usize,
     pub seed: u64,
+    /// Cosine decay from `adamw.lr` to `min_lr` over this many steps after warm-up (0: the
+    /// rate stays constant).
+    #[serde(default)]
+    pub decay_steps: u64,
+    #[serde(default)]
+    pub min_lr: f64,
+    /// Standard deviation, in bins, of Gaussian soft targets for the position dims (0: the
+    /// one-hot targets upstream uses). Neighbouring position bins are neighbouring places, and
+    /// a target spread over them teaches the bbox-to-bin map in far fewer steps.
+    #[serde(default)]
+    pub label_sigma: f64,
+}
+
+/// Soft targets for `tgt` (values in 0..bins): a Gaussian of `sigma` bins around each target,
+/// normalised over the bins; shape `(n, bins)` flattened.
+pub fn gaussian_targets(tgt: &[u32], bins: usize, sigma: f64) -> Vec<f32> {
+    let mut out = Vec::with_capacity(tgt.len() * bins);
+    for &t in tgt {
+        let row: Vec<f64> = (0..bins)
+            .map(|j| {
+                let d = j as f64 - t as f64;
+                (-d * d / (2.0 * sigma * sigma)).exp()
+            })
+            .collect();
+        let z: f64 = row.iter().sum();
+        out.extend(row.iter().map(|v| (v / z) as f32));
+    }
+    out
 }
 
 /// A demo ready for the policy: prompt items, observations and target actions.
@@ -102,7 +130,11 @@ pub fn load_demo_files(
 
 /// Mean cross-entropy over every step and action dim of `samples`, which must have equal step
 /// counts: one batched forward, history teacher-forced.
-pub fn batch_loss(policy: &VimaPolicy, samples: &[&Sample]) -> Result<(Tensor, usize)> {
+pub fn batch_loss(
+    policy: &VimaPolicy,
+    samples: &[&Sample],
+    label_sigma: f64,
+) -> Result<(Tensor, usize)> {
     let l = samples[0].actions.len();
     if samples
         .iter()
@@ -140,9 +172,17 @@ pub fn batch_loss(policy: &VimaPolicy, samples: &[&Sample]) -> Result<(Tensor, u
             let tgt: Vec<u32> = (0..l)
                 .flat_map(|t| samples.iter().map(move |s| s.actions[t].heads()[h][d]))
                 .collect();
-            let tgt = Tensor::from_vec(tgt, (l, b, 1), dev)?;
             let lp = log_softmax_last(dim_logits)?; // (L, B, bins)
-            let nll = lp.gather(&tgt, 2)?.sum_all()?.neg()?;
+            let is_position = ACTION_HEADS[h].0.ends_with("position");
+            let nll = if is_position && label_sigma > 0.0 {
+                let bins = lp.dim(2)?;
+                let q = gaussian_targets(&tgt, bins, label_sigma);
+                let q = Tensor::from_vec(q, (l, b, bins), dev)?;
+                (lp * q)?.sum_all()?.neg()?
+            } else {
+                let tgt = Tensor::from_vec(tgt, (l, b, 1), dev)?;
+                lp.gather(&tgt, 2)?.sum_all()?.neg()?
+            };
             total = Some(match total {
                 Some(t) => (t + nll)?,
                 None => nll,
@@ -154,7 +194,7 @@ pub fn batch_loss(policy: &VimaPolicy, samples: &[&Sample]) -> Result<(Tensor, u
 }
 
 /// Mean loss of `samples` grouped by step count (one forward per group).
-pub fn mean_loss(policy: &VimaPolicy, samples: &[&Sample]) -> Result<Tensor> {
+pub fn mean_loss(policy: &VimaPolicy, samples: &[&Sample], label_sigma: f64) -> Result<Tensor> {
     let mut groups: BTreeMap<usize, Vec<&Sample>> = BTreeMap::new();
     for s in samples {
         groups.entry(s.actions.len()).or_default().push(s);
@@ -162,7 +202,7 @@ pub fn mean_loss(policy: &VimaPolicy, samples: &[&Sample]) -> Result<Tensor> {
     let mut total: Option<Tensor> = None;
     let mut n = 0;
     for g in groups.values() {
-        let (s, k) = batch_loss(policy, g)?;
+        let (s, k) = batch_loss(policy, g, label_sigma)?;
         n += k;
         total = Some(match total {
             Some(t) => (t + s)?,
@@ -245,36 +285,43 @@ impl Trainer {
         })
     }
 
-    /// The learning rate of the next step (linear warm-up, then constant).
+    /// The learning rate of the next step: linear warm-up, then constant or a cosine decay to
+    /// `min_lr` over `decay_steps`.
     pub fn lr(&self) -> f64 {
-        let w = self.config.warmup;
-        let f = if w == 0 || self.step >= w {
-            1.0
-        } else {
-            (self.step + 1) as f64 / w as f64
-        };
-        self.config.adamw.lr * f
+        let c = &self.config;
+        let w = c.warmup;
+        if w > 0 && self.step < w {
+            return c.adamw.lr * (self.step + 1) as f64 / w as f64;
+        }
+        if c.decay_steps == 0 {
+            return c.adamw.lr;
+        }
+        let x = ((self.step - w) as f64 / c.decay_steps as f64).min(1.0);
+        c.min_lr + 0.5 * (c.adamw.lr - c.min_lr) * (1.0 + (std::f64::consts::PI * x).cos())
     }
 
-    /// The sample indices of step `t`: epochs are seeded permutations of the data.
-    pub fn batch_indices(&self, n: usize, t: u64) -> Vec<usize> {
+    /// The sample indices of step `t`. Batches hold demos of one step count (one batched
+    /// forward instead of one per length, several times faster on CPUs): each epoch shuffles
+    /// every length bucket, cuts it into batches and shuffles the batches, all from
+    /// (seed, epoch), so step `t` is the same batch however the run got there.
+    pub fn batch_indices(&self, lengths: &[usize], t: u64) -> Vec<usize> {
         let bs = self.config.batch.max(1);
-        let mut out = Vec::with_capacity(bs);
-        let mut perm_epoch = u64::MAX;
-        let mut perm: Vec<usize> = Vec::new();
-        for j in 0..bs as u64 {
-            let k = t * bs as u64 + j;
-            let epoch = k / n as u64;
-            if epoch != perm_epoch {
-                let mut rng = ChaCha8Rng::seed_from_u64(self.config.seed);
-                rng.set_stream(epoch);
-                perm = (0..n).collect();
-                perm.shuffle(&mut rng);
-                perm_epoch = epoch;
-            }
-            out.push(perm[(k % n as u64) as usize]);
+        let mut buckets: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+        for (i, &l) in lengths.iter().enumerate() {
+            buckets.entry(l).or_default().push(i);
         }
-        out
+        let per_epoch: u64 = buckets.values().map(|b| b.len().div_ceil(bs) as u64).sum();
+        let (epoch, k) = (t / per_epoch, (t % per_epoch) as usize);
+        let mut rng = ChaCha8Rng::seed_from_u64(self.config.seed);
+        rng.set_stream(epoch);
+        let mut batches: Vec<Vec<usize>> = Vec::new();
+        for b in buckets.values() {
+            let mut b = b.clone();
+            b.shuffle(&mut rng);
+            batches.extend(b.chunks(bs).map(<[usize]>::to_vec));
+        }
+        batches.shuffle(&mut rng);
+        batches.swap_remove(k)
     }
 
     /// One optimisation step on `data`; returns the batch loss.
@@ -282,9 +329,10 @@ impl Trainer {
         if data.is_empty() {
             return Err(ModelError::Input("no training demos".into()));
         }
-        let idx = self.batch_indices(data.len(), self.step);
+        let lengths: Vec<usize> = data.iter().map(|s| s.actions.len()).collect();
+        let idx = self.batch_indices(&lengths, self.step);
         let batch: Vec<&Sample> = idx.iter().map(|&i| &data[i]).collect();
-        let loss = mean_loss(&self.policy, &batch)?;
+        let loss = mean_loss(&self.policy, &batch, self.config.label_sigma)?;
         let grads = loss.backward()?;
         let lr = self.lr();
         self.opt.step(&grads, lr)?;
@@ -300,7 +348,9 @@ impl Trainer {
         let bs = self.config.batch.max(1);
         for c in data.chunks(bs) {
             let refs: Vec<&Sample> = c.iter().collect();
-            s += mean_loss(&self.policy, &refs)?.to_scalar::<f32>()? as f64 * c.len() as f64;
+            s += mean_loss(&self.policy, &refs, self.config.label_sigma)?.to_scalar::<f32>()?
+                as f64
+                * c.len() as f64;
         }
         Ok((s / data.len().max(1) as f64) as f32)
     }
@@ -399,4 +449,49 @@ pub fn bin_accuracy(policy: &VimaPolicy, data: &[Sample]) -> Result<f32> {
         }
     }
     Ok(hit as f32 / n.max(1) as f32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gaussian_targets_are_distributions_peaked_at_the_target() {
+        let q = gaussian_targets(&[0, 7, 49], 50, 1.5);
+        for (row, t) in q.chunks(50).zip([0usize, 7, 49]) {
+            let s: f32 = row.iter().sum();
+            assert!((s - 1.0).abs() < 1e-5, "row sums to {s}");
+            let argmax = (0..50).max_by(|&a, &b| row[a].total_cmp(&row[b])).unwrap();
+            assert_eq!(argmax, t);
+            let next = if t + 1 < 50 { t + 1 } else { t - 1 };
+            assert!(row[next] < row[t]);
+        }
+    }
+
+    #[test]
+    fn the_schedule_warms_up_then_decays_to_the_floor() {
+        let config = TrainConfig {
+            sizes: PolicySizes::tiny(100),
+            adamw: AdamWParams {
+                lr: 1e-3,
+                ..AdamWParams::default()
+            },
+            warmup: 10,
+            batch: 1,
+            seed: 0,
+            decay_steps: 100,
+            min_lr: 1e-4,
+            label_sigma: 0.0,
+        };
+        let mut t = Trainer::new(config).unwrap();
+        let at = |t: &mut Trainer, s: u64| {
+            t.step = s;
+            t.lr()
+        };
+        assert!((at(&mut t, 0) - 1e-4).abs() < 1e-12);
+        assert!((at(&mut t, 10) - 1e-3).abs() < 1e-12);
+        assert!((at(&mut t, 60) - 5.5e-4).abs() < 1e-9);
+        assert!((at(&mut t, 110) - 1e-4).abs() < 1e-12);
+        assert!((at(&mut t, 500) - 1e-4).abs() < 1e-12);
+    }
 }

@@ -46,6 +46,10 @@ fn config(seed: u64) -> TrainConfig {
         warmup: 2,
         batch: 3,
         seed,
+        // Soft position targets and the cosine schedule: the path the default model trains on.
+        decay_steps: 20,
+        min_lr: 3e-4,
+        label_sigma: 1.5,
     }
 }
 
