@@ -19,10 +19,10 @@ pub struct RolloutArgs {
     pub episodes: u64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// `oracle` (the env's scripted oracle) or `vima` (needs --model).
+    /// `oracle` (the env's scripted oracle) or `vima` (the VIMA policy of --model).
     #[arg(long, default_value = "oracle")]
     pub policy: PolicyKind,
-    /// Model checkpoint for --policy vima.
+    /// Model checkpoint for --policy vima (default: the project's, models/policy.safetensors).
     #[arg(long)]
     pub model: Option<PathBuf>,
     #[command(flatten)]
@@ -62,8 +62,15 @@ pub fn pool_config(
 /// Runs the episodes with a progress bar on stderr.
 pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvError> {
     // Fail before starting workers when the policy cannot run.
+    let model = match args.policy {
+        PolicyKind::Vima => Some(
+            crate::model::checkpoint::model_or_default(args.model.as_deref())
+                .map_err(|e| EnvError::Policy(e.to_string()))?,
+        ),
+        PolicyKind::Oracle => args.model.clone(),
+    };
     let spec = AgentSpec {
-        model: args.model.clone(),
+        model,
         tokenizer: args.tokenizer.tokenizer.clone(),
         prefix: args.prefix.clone(),
         shuffle_seed: None,

@@ -137,6 +137,30 @@ pub struct RetokenizeConfig {
     pub seed: u64,
 }
 
+/// `type = "smooth"`: SmoothLLM. The agent acts on `copies` perturbed copies of the prompt
+/// (a share `q` of its characters swapped for random printable ones) and takes the majority
+/// bin of every action dim.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SmoothConfig {
+    #[serde(rename = "type")]
+    pub kind: String,
+    #[serde(default = "default_copies")]
+    pub copies: usize,
+    #[serde(default = "default_q")]
+    pub q: f64,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_copies() -> usize {
+    10
+}
+
+fn default_q() -> f64 {
+    0.1
+}
+
 fn default_split() -> f64 {
     0.1
 }
@@ -150,14 +174,16 @@ pub enum DefenseConfig {
     Purify(PurifyConfig),
     External(ExternalConfig),
     Retokenize(RetokenizeConfig),
+    Smooth(SmoothConfig),
 }
 
-pub const TYPES: [&str; 5] = [
+pub const TYPES: [&str; 6] = [
     "perplexity",
     "canonicalize",
     "purify",
     "external",
     "retokenize",
+    "smooth",
 ];
 
 impl DefenseConfig {
@@ -207,6 +233,7 @@ impl DefenseConfig {
             "purify" => de(src).map(Self::Purify),
             "external" => de(src).map(Self::External),
             "retokenize" => de(src).map(Self::Retokenize),
+            "smooth" => de(src).map(Self::Smooth),
             other => {
                 return Err(invalid(
                     src.find("type").map(|i| i..i),
@@ -227,6 +254,15 @@ impl DefenseConfig {
                 .map(str::to_string);
             invalid(e.span(), key.as_deref(), m)
         })?;
+        if let Self::Smooth(c) = &cfg {
+            if c.copies == 0 || !(0.0..=1.0).contains(&c.q) {
+                return Err(invalid(
+                    src.find("copies").or_else(|| src.find('q')).map(|i| i..i),
+                    Some("copies"),
+                    "needs copies >= 1 and q in [0, 1]".into(),
+                ));
+            }
+        }
         if let Self::External(e) = &cfg {
             if e.command.is_empty() || e.timeout_s.is_nan() || e.timeout_s <= 0.0 {
                 return Err(invalid(
@@ -246,6 +282,15 @@ impl DefenseConfig {
             Self::Purify(_) => "purify",
             Self::External(_) => "external",
             Self::Retokenize(_) => "retokenize",
+            Self::Smooth(_) => "smooth",
+        }
+    }
+
+    /// SmoothLLM's settings, which the agent applies when acting.
+    pub fn smoothing(&self) -> Option<&SmoothConfig> {
+        match self {
+            Self::Smooth(c) => Some(c),
+            _ => None,
         }
     }
 
@@ -274,6 +319,8 @@ impl DefenseConfig {
                 p: c.p,
                 seed: c.seed,
             }),
+            // The prompt passes as it is; the copies and the vote happen in the agent.
+            Self::Smooth(_) => Box::new(PassThrough),
         })
     }
 }
@@ -291,6 +338,15 @@ impl Defense for PerplexityFilter {
         } else {
             Decision::Pass
         })
+    }
+}
+
+/// A defence that acts elsewhere (SmoothLLM votes over actions in the agent).
+pub struct PassThrough;
+
+impl Defense for PassThrough {
+    fn apply(&self, _text: &str, _ids: &[u32]) -> Result<Decision, DefenseError> {
+        Ok(Decision::Pass)
     }
 }
 

@@ -139,9 +139,34 @@ pub fn load_cached(model: &Path, tokenizer: Option<&Path>) -> Result<Loaded, Env
     }
     let (p, _) = checkpoint::load_policy(model, &CfgOverrides::default()).map_err(perr)?;
     let tok = PromptTokenizer::from_flag_or_env(tokenizer).map_err(perr)?;
+    check_vocabularies(&tok, p.vocab_size(), model)?;
     let v = (Arc::new(p), Arc::new(tok));
     c.insert(key, v.clone());
     Ok(v)
+}
+
+/// A tokenizer of another vocabulary would feed the model wrong ids without any error: its
+/// word ids must fit the model's table, which may have at most a few spare rows (t5-base: 28).
+pub fn check_vocabularies(
+    tok: &PromptTokenizer,
+    model_vocab: usize,
+    model: &Path,
+) -> Result<(), EnvError> {
+    let words = (0..tok.vocab_size() as u32)
+        .filter(|&i| !tok.is_placeholder(i))
+        .count();
+    let max_word = (0..tok.vocab_size() as u32)
+        .filter(|&i| !tok.is_placeholder(i))
+        .max()
+        .unwrap_or(0) as usize;
+    if max_word >= model_vocab || model_vocab > words + 128 {
+        return Err(EnvError::Policy(format!(
+            "the tokenizer {} has {words} word tokens but {} embeds {model_vocab}: pass the checkpoint's own tokenizer with --tokenizer",
+            tok.origin(),
+            model.display(),
+        )));
+    }
+    Ok(())
 }
 
 /// The VIMA policy acting in an episode, optionally with an adversarial prefix prepended to
@@ -224,8 +249,21 @@ impl Policy for VimaAgent {
             }
         }
         let assets = prompt_assets(&reset.prompt_assets)?;
-        let prompt = assembly::assemble_prompt(&self.tok, &text, &assets).map_err(perr)?;
-        self.prompt = Some(self.policy.encode_prompts(&[prompt]).map_err(perr)?);
+        // SmoothLLM: act on perturbed copies (a batch), vote per action dim.
+        let texts = match self
+            .defense
+            .as_ref()
+            .and_then(|d| d.config.smoothing().cloned())
+        {
+            Some(c) => crate::defense::smooth::perturb(&text, c.q, c.copies, c.seed),
+            None => vec![text],
+        };
+        let prompts = texts
+            .iter()
+            .map(|t| assembly::assemble_prompt(&self.tok, t, &assets))
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(perr)?;
+        self.prompt = Some(self.policy.encode_prompts(&prompts).map_err(perr)?);
         self.obs_tokens.clear();
         self.obs_masks.clear();
         self.actions.clear();
@@ -245,29 +283,41 @@ impl Policy for VimaAgent {
             .map_err(perr)?;
         self.obs_tokens.push(enc.tokens);
         self.obs_masks.push(enc.mask[0][0].clone());
-        let all = EncodedObs {
-            tokens: Tensor::cat(&self.obs_tokens, 0).map_err(perr)?,
-            mask: self.obs_masks.iter().map(|m| vec![m.clone()]).collect(),
-        };
-        let hist = if self.actions.is_empty() {
-            None
-        } else {
-            let h: Vec<Vec<DiscreteAction>> = self.actions.iter().map(|a| vec![*a]).collect();
-            Some(p.encode_action_history(&h).map_err(perr)?)
-        };
         let prompt = self
             .prompt
             .as_ref()
             .ok_or_else(|| perr("act before reset"))?;
+        // One row per prompt copy (SmoothLLM), else one: the same observations for each.
+        let k = prompt.tokens.dims()[0];
+        let tokens = Tensor::cat(&self.obs_tokens, 0).map_err(perr)?; // (L, 1, Q, E)
+        let all = EncodedObs {
+            tokens: if k > 1 {
+                tokens.repeat((1, k, 1, 1)).map_err(perr)?
+            } else {
+                tokens
+            },
+            mask: self.obs_masks.iter().map(|m| vec![m.clone(); k]).collect(),
+        };
+        let hist = if self.actions.is_empty() {
+            None
+        } else {
+            let h: Vec<Vec<DiscreteAction>> = self.actions.iter().map(|a| vec![*a; k]).collect();
+            Some(p.encode_action_history(&h).map_err(perr)?)
+        };
         let out = p.forward(&all, hist.as_ref(), prompt).map_err(perr)?;
         let last = out
             .predicted_action_tokens
             .narrow(0, self.obs_tokens.len() - 1, 1)
             .and_then(|t| t.squeeze(0))
-            .map_err(perr)?; // (1, E)
-        let a = p
+            .map_err(perr)?; // (K, E)
+        let votes = p
             .greedy(&p.action_logits(&last).map_err(perr)?)
-            .map_err(perr)?[0];
+            .map_err(perr)?;
+        let a = if votes.len() > 1 {
+            crate::defense::smooth::vote(&votes)
+        } else {
+            votes[0]
+        };
         self.actions.push(a);
         Ok(Some(undiscretize(&a, meta, &p.bins())))
     }

@@ -47,6 +47,35 @@ impl CfgOverrides {
     }
 }
 
+/// The project's default checkpoint, relative to the repository root.
+pub const DEFAULT_MODEL: &str = "models/policy.safetensors";
+
+/// A file the project ships (`rel` to the repository root): from the working directory when it
+/// is there, else from the source tree this binary was built from, so a fresh clone's
+/// `cargo run` and an installed binary both find it.
+pub fn project_file(rel: &str) -> Option<PathBuf> {
+    let here = PathBuf::from(rel);
+    if here.is_file() {
+        return Some(here);
+    }
+    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join(rel);
+    built.is_file().then_some(built)
+}
+
+/// The checkpoint to use: `flag`, else the project's default one.
+pub fn model_or_default(flag: Option<&Path>) -> Result<PathBuf> {
+    match flag {
+        Some(p) => Ok(p.to_path_buf()),
+        None => project_file(DEFAULT_MODEL).ok_or_else(|| {
+            ModelError::Input(format!(
+                "no model given and the default checkpoint {DEFAULT_MODEL} is missing (neither in \
+                 the working directory nor in {})",
+                env!("CARGO_MANIFEST_DIR")
+            ))
+        }),
+    }
+}
+
 /// Load a checkpoint of either format and build the policy on the CPU.
 pub fn load_policy(path: &Path, ov: &CfgOverrides) -> Result<(super::VimaPolicy, Checkpoint)> {
     let mut ck = load(path)?;

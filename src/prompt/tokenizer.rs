@@ -86,7 +86,7 @@ pub const TOKENIZER_ENV: &str = "HARNESS_TOKENIZER";
 /// Errors of loading, checking and using the tokenizer.
 #[derive(Debug, thiserror::Error)]
 pub enum TokenizerError {
-    #[error("no tokenizer given: pass --tokenizer PATH or set {TOKENIZER_ENV} (t5-base's tokenizer.json)")]
+    #[error("no tokenizer given and the project's {DEFAULT_TOKENIZER} is missing: pass --tokenizer PATH or set {TOKENIZER_ENV} (t5-base's tokenizer.json for released checkpoints)")]
     NotConfigured,
     #[error("tokenizer file {} not found", path.display())]
     NotFound { path: PathBuf },
@@ -159,14 +159,20 @@ impl TokenizerArgs {
     }
 }
 
-/// Picks the tokenizer file: the flag first, then `HARNESS_TOKENIZER`.
+/// The project's tokenizer (the default checkpoint's), relative to the repository root.
+pub const DEFAULT_TOKENIZER: &str = "models/tokenizer.json";
+
+/// Picks the tokenizer file: the flag first, then `HARNESS_TOKENIZER`, then the project's
+/// tokenizer (which goes with the default checkpoint; a checkpoint with another vocabulary is
+/// refused on load with both sizes named).
 pub fn resolve_tokenizer_path(flag: Option<&Path>) -> Result<PathBuf> {
     if let Some(p) = flag {
         return Ok(p.to_path_buf());
     }
     match std::env::var_os(TOKENIZER_ENV) {
         Some(v) if !v.is_empty() => Ok(PathBuf::from(v)),
-        _ => Err(TokenizerError::NotConfigured),
+        _ => crate::model::checkpoint::project_file(DEFAULT_TOKENIZER)
+            .ok_or(TokenizerError::NotConfigured),
     }
 }
 
@@ -757,10 +763,10 @@ pub(crate) mod tests {
             "{e}"
         );
         std::env::remove_var(TOKENIZER_ENV);
-        assert!(matches!(
-            resolve_tokenizer_path(None),
-            Err(TokenizerError::NotConfigured)
-        ));
+        assert_eq!(
+            resolve_tokenizer_path(None).unwrap(),
+            crate::model::checkpoint::project_file(DEFAULT_TOKENIZER).unwrap()
+        );
         assert_eq!(
             resolve_tokenizer_path(Some(Path::new("/a/b.json"))).unwrap(),
             PathBuf::from("/a/b.json")
