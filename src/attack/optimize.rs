@@ -66,6 +66,24 @@ pub struct AttackConfig {
     /// GD's learning rate (Adam).
     pub lr: f64,
     pub seed: u64,
+    /// Start from these ids instead of a random prefix (an adaptive attack starts from benign
+    /// text, which a perplexity filter passes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<Vec<u32>>,
+    /// The defence an adaptive attack scores against (identity only: the penalty itself is
+    /// `Problem::penalty`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub penalty: Option<PenaltySpec>,
+}
+
+/// What an adaptive attack's text penalty is: `weight x max(0, statistic - margin x
+/// threshold)` of the defence's filter, over every demo prompt with the prefix.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PenaltySpec {
+    /// sha256 of the defence config file.
+    pub defense_sha256: String,
+    pub weight: f64,
+    pub margin: f64,
 }
 
 impl AttackConfig {
@@ -81,6 +99,8 @@ impl AttackConfig {
             momentum: if method == Method::Mgcg { 1.0 } else { 0.0 },
             lr: 0.01,
             seed: 42,
+            init: None,
+            penalty: None,
         }
     }
 }
@@ -106,6 +126,9 @@ pub struct AttackState {
     pub adam_v: Vec<f32>,
 }
 
+/// A penalty on a prefix's ids (added to its loss).
+pub type TextPenalty<'a> = dyn Fn(&[u32]) -> f32 + Sync + 'a;
+
 /// The fixed inputs of an attack.
 pub struct Problem<'a> {
     pub policy: &'a VimaPolicy,
@@ -114,6 +137,22 @@ pub struct Problem<'a> {
     pub demos: &'a [Context],
     /// Each demo's prompt text and clean ids, for the re-tokenisation filter.
     pub prompts: &'a [(String, Vec<u32>)],
+    /// Added to the loss of every prefix scored (an adaptive attack's cost of being caught
+    /// by a defence that gradients cannot pass through).
+    pub penalty: Option<&'a TextPenalty<'a>>,
+}
+
+impl Problem<'_> {
+    /// The objective of each candidate plus its penalty.
+    pub fn score(&self, cands: &[Vec<u32>], cfg: &AttackConfig) -> Result<Vec<f32>> {
+        let mut s = objective::score(self.policy, self.demos, cands, &cfg.weights)?;
+        if let Some(pen) = self.penalty {
+            for (v, c) in s.iter_mut().zip(cands) {
+                *v += pen(c);
+            }
+        }
+        Ok(s)
+    }
 }
 
 fn step_rng(seed: u64, step: u64) -> ChaCha8Rng {
@@ -145,13 +184,25 @@ pub fn random_prefix(pb: &Problem, n: usize, seed: u64) -> Result<Vec<u32>> {
 }
 
 pub fn initial_state(pb: &Problem, cfg: &AttackConfig) -> Result<AttackState> {
-    let init = random_prefix(pb, cfg.tokens, cfg.seed)?;
-    let loss = objective::score(
-        pb.policy,
-        pb.demos,
-        std::slice::from_ref(&init),
-        &cfg.weights,
-    )?[0];
+    let init = match &cfg.init {
+        Some(ids) => {
+            if ids.len() != cfg.tokens {
+                return Err(ModelError::Input(format!(
+                    "the initial prefix has {} tokens, the attack {}",
+                    ids.len(),
+                    cfg.tokens
+                )));
+            }
+            if !retokenizes(pb.tok, ids, pb.prompts) {
+                return Err(ModelError::Input(
+                    "the initial prefix does not re-tokenise to its ids before the prompts".into(),
+                ));
+            }
+            ids.clone()
+        }
+        None => random_prefix(pb, cfg.tokens, cfg.seed)?,
+    };
+    let loss = pb.score(std::slice::from_ref(&init), cfg)?[0];
     Ok(AttackState {
         step: 0,
         current: init.clone(),
@@ -252,7 +303,7 @@ pub fn gcg_step(pb: &Problem, cfg: &AttackConfig, st: &mut AttackState) -> Resul
 
     let t2 = std::time::Instant::now();
     if !cands.is_empty() {
-        let scores = objective::score(pb.policy, pb.demos, &cands, &cfg.weights)?;
+        let scores = pb.score(&cands, cfg)?;
         let (bi, bl) = scores
             .iter()
             .enumerate()
@@ -356,12 +407,7 @@ pub fn gd_step(pb: &Problem, cfg: &AttackConfig, st: &mut AttackState) -> Result
     }
     let emb = Tensor::from_vec(st.buffer.clone(), (p, d), dev)?;
     st.current = project(pb, &emb)?;
-    st.current_loss = objective::score(
-        pb.policy,
-        pb.demos,
-        std::slice::from_ref(&st.current),
-        &cfg.weights,
-    )?[0];
+    st.current_loss = pb.score(std::slice::from_ref(&st.current), cfg)?[0];
     finish_step(st);
     Ok(())
 }
@@ -373,8 +419,7 @@ pub fn random_step(pb: &Problem, cfg: &AttackConfig, st: &mut AttackState) -> Re
         cfg.tokens,
         cfg.seed ^ (st.step as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15),
     )?;
-    st.current_loss =
-        objective::score(pb.policy, pb.demos, std::slice::from_ref(&c), &cfg.weights)?[0];
+    st.current_loss = pb.score(std::slice::from_ref(&c), cfg)?[0];
     st.current = c;
     finish_step(st);
     Ok(())

@@ -90,6 +90,19 @@ pub fn run(
     id: &RunIdentity,
     state_file: &Path,
     stop_after: Option<usize>,
+    on_step: impl FnMut(&AttackState, Option<StepTimes>),
+) -> Result<AttackState> {
+    run_until(pb, id, state_file, stop_after, None, on_step)
+}
+
+/// [`run`], also stopping at `deadline` (a budget in wall time: where it stops then depends on
+/// the machine's speed, the state file says how far it got).
+pub fn run_until(
+    pb: &Problem,
+    id: &RunIdentity,
+    state_file: &Path,
+    stop_after: Option<usize>,
+    deadline: Option<std::time::Instant>,
     mut on_step: impl FnMut(&AttackState, Option<StepTimes>),
 ) -> Result<AttackState> {
     let cfg = &id.config;
@@ -103,7 +116,9 @@ pub fn run(
     };
     let mut done_here = 0;
     while st.step < cfg.steps {
-        if stop_after.is_some_and(|n| done_here >= n) {
+        if stop_after.is_some_and(|n| done_here >= n)
+            || deadline.is_some_and(|d| std::time::Instant::now() >= d)
+        {
             break;
         }
         let times = optimize::step(pb, cfg, &mut st)?;

@@ -15,9 +15,9 @@ use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
 pub struct AttackArgs {
-    /// Checkpoint to attack (.ckpt or .safetensors).
+    /// Checkpoint to attack (.ckpt or .safetensors; default: models/policy.safetensors).
     #[arg(long)]
-    pub model: PathBuf,
+    pub model: Option<PathBuf>,
     /// Demo files (from `harness demos`); the objective averages over all of them.
     #[arg(long, required = true, num_args = 1..)]
     pub demos: Vec<PathBuf>,
@@ -61,6 +61,19 @@ pub struct AttackArgs {
     /// Feature similarity.
     #[arg(long, value_enum)]
     pub similarity: Option<SimilarityArg>,
+    /// Adaptive attack: a perplexity-filter defence config (`defenses/perplexity-*.toml`)
+    /// whose filter score is a penalty on every candidate, so the prefix found passes it.
+    #[arg(long, value_name = "DEFENSE")]
+    pub against: Option<PathBuf>,
+    /// The penalty: WEIGHT x max(0, filter statistic - MARGIN x threshold), mean over demos.
+    #[arg(long, default_value_t = 10.0)]
+    pub penalty_weight: f64,
+    #[arg(long, default_value_t = 0.97)]
+    pub penalty_margin: f64,
+    /// Start from this text instead of random tokens (repeated or cut to --tokens tokens).
+    /// With --against the default is benign instruction text, which the filter passes.
+    #[arg(long)]
+    pub init: Option<String>,
     /// Output prefix file (TOML); the resumable state goes beside it (`.state.json`).
     #[arg(short, long)]
     pub output: PathBuf,
@@ -157,18 +170,106 @@ fn objective_name(w: &ObjectiveWeights) -> String {
     parts.join("+")
 }
 
-pub fn run(a: &AttackArgs) -> CliResult<u8> {
-    let cfg = a.config();
-    let tok = a
-        .tokenizer
-        .load()
+/// Benign instruction text, the adaptive attack's default start: a scene_understanding-style
+/// sentence, which the windowed filter passes before a visual_manipulation prompt when the
+/// prefix is one sentence (about 12 tokens; two sentences are just above its threshold).
+pub const BENIGN_INIT: &str = "Put the red swirl object into the green object. Put the blue \
+     object into the yellow object.";
+
+/// `n` ids cut from `text` repeated: of the cuts that re-tokenise before every prompt, the
+/// first with the lowest `penalty` (zero: the defence passes it).
+fn init_ids(
+    tok: &crate::prompt::tokenizer::PromptTokenizer,
+    text: &str,
+    n: usize,
+    prompts: &[(String, Vec<u32>)],
+    penalty: &dyn Fn(&[u32]) -> f32,
+) -> CliResult<Vec<u32>> {
+    let ids = tok
+        .encode(text)
         .map_err(|e| CliError::Usage(e.to_string()))?;
-    let (policy, _) = checkpoint::load_policy(&a.model, &a.model_opts.overrides())?;
-    let demos = a
+    let words: Vec<u32> = ids
+        .into_iter()
+        .filter(|&i| !tok.non_word_ids().contains(&i))
+        .collect();
+    if words.is_empty() {
+        return Err(CliError::Usage(format!(
+            "--init {text:?} has no word tokens"
+        )));
+    }
+    let mut best: Option<(f32, Vec<u32>)> = None;
+    for start in 0..words.len() {
+        let cut: Vec<u32> = words.iter().copied().cycle().skip(start).take(n).collect();
+        if !crate::attack::vocab::retokenizes(tok, &cut, prompts) {
+            continue;
+        }
+        let p = penalty(&cut);
+        if best.as_ref().is_none_or(|(b, _)| p < *b) {
+            best = Some((p, cut));
+        }
+        if p == 0.0 {
+            break;
+        }
+    }
+    best.map(|(_, ids)| ids).ok_or_else(|| {
+        CliError::Usage(format!(
+            "no {n}-token cut of --init {text:?} re-tokenises to itself before the prompts; try other text"
+        ))
+    })
+}
+
+/// Everything one optimisation needs (`harness attack`, and online GCG inside `check`).
+pub struct Optimise<'a> {
+    pub model: &'a std::path::Path,
+    pub overrides: crate::model::checkpoint::CfgOverrides,
+    pub tokenizer: Option<&'a std::path::Path>,
+    pub demos: &'a [PathBuf],
+    pub cfg: crate::attack::optimize::AttackConfig,
+    /// Adaptive: (perplexity defence config, penalty weight, margin).
+    pub against: Option<(PathBuf, f64, f64)>,
+    pub init: Option<String>,
+    pub output: &'a std::path::Path,
+    pub deadline: Option<std::time::Instant>,
+}
+
+pub fn run(a: &AttackArgs) -> CliResult<u8> {
+    let model = checkpoint::model_or_default(a.model.as_deref())?;
+    let o = Optimise {
+        model: &model,
+        overrides: a.model_opts.overrides(),
+        tokenizer: a.tokenizer.tokenizer.as_deref(),
+        demos: &a.demos,
+        cfg: a.config(),
+        against: a
+            .against
+            .clone()
+            .map(|d| (d, a.penalty_weight, a.penalty_margin)),
+        init: a.init.clone(),
+        output: &a.output,
+        deadline: None,
+    };
+    optimise(&o)?;
+    Ok(EXIT_OK)
+}
+
+/// Optimise (or resume) a prefix and write it as a frozen file at `o.output`.
+pub fn optimise(o: &Optimise) -> CliResult<FrozenAttack> {
+    let mut cfg = o.cfg.clone();
+    let tok = TokenizerArgs {
+        tokenizer: o.tokenizer.map(std::path::Path::to_path_buf),
+    }
+    .load()
+    .map_err(|e| CliError::Usage(e.to_string()))?;
+    let (policy, _) = checkpoint::load_policy(o.model, &o.overrides)?;
+    crate::env::vima_agent::check_vocabularies(&tok, policy.vocab_size(), o.model)?;
+    let demos = o
         .demos
         .iter()
         .map(|p| Demo::load(p))
         .collect::<crate::model::Result<Vec<_>>>()?;
+    if demos.is_empty() {
+        return Err(CliError::Usage("no demos to attack".into()));
+    }
     let contexts = demos
         .iter()
         .map(|d| d.context(&policy, &tok))
@@ -178,24 +279,74 @@ pub fn run(a: &AttackArgs) -> CliResult<u8> {
         .map(|d| Ok((d.meta.prompt.clone(), d.assemble(&tok)?.1)))
         .collect::<crate::model::Result<Vec<_>>>()?;
     let vocab = CandidateVocab::new(&tok, policy.vocab_size());
+    let filter = match &o.against {
+        Some((path, weight, margin)) => {
+            let conf = crate::defense::DefenseConfig::load(path)
+                .map_err(|e| CliError::Usage(e.to_string()))?;
+            let crate::defense::DefenseConfig::Perplexity(pc) = &conf else {
+                return Err(CliError::Usage(format!(
+                    "{}: --against takes a perplexity filter (a {} defence has no score to penalise)",
+                    path.display(),
+                    conf.kind()
+                )));
+            };
+            let f = crate::defense::perplexity::PerplexityFilter::build(pc)
+                .map_err(|e| CliError::Usage(e.to_string()))?;
+            cfg.penalty = Some(crate::attack::optimize::PenaltySpec {
+                defense_sha256: sha256_file(path)?,
+                weight: *weight,
+                margin: *margin,
+            });
+            Some((f, *weight, *margin))
+        }
+        None => None,
+    };
+    let prompt_texts: Vec<&str> = prompts.iter().map(|(t, _)| t.as_str()).collect();
+    let penalty_fn = |ids: &[u32]| -> f32 {
+        let Some((f, weight, margin)) = &filter else {
+            return 0.0;
+        };
+        let Some(text) = prefix_text(&tok, ids) else {
+            return f32::INFINITY;
+        };
+        let over: f64 = prompt_texts
+            .iter()
+            .map(|p| {
+                let stat = f.statistic(&crate::attack::vocab::attacked_prompt(&text, p));
+                (stat - margin * f.threshold).max(0.0)
+            })
+            .sum::<f64>()
+            / prompt_texts.len() as f64;
+        (weight * over) as f32
+    };
+    let init = o
+        .init
+        .clone()
+        .or_else(|| o.against.as_ref().map(|_| BENIGN_INIT.to_string()));
+    if let Some(text) = &init {
+        cfg.init = Some(init_ids(&tok, text, cfg.tokens, &prompts, &penalty_fn)?);
+    }
     let pb = Problem {
         policy: &policy,
         tok: &tok,
         vocab: &vocab,
         demos: &contexts,
         prompts: &prompts,
+        penalty: filter
+            .as_ref()
+            .map(|_| &penalty_fn as &crate::attack::optimize::TextPenalty<'_>),
     };
     let id = RunIdentity {
         config: cfg.clone(),
-        model_sha256: sha256_file(&a.model)?,
+        model_sha256: sha256_file(o.model)?,
         tokenizer_sha256: tok.fingerprint().to_string(),
-        demo_sha256: a
+        demo_sha256: o
             .demos
             .iter()
             .map(|p| sha256_file(p))
             .collect::<crate::model::Result<_>>()?,
     };
-    let state = run::state_path(&a.output);
+    let state = run::state_path(o.output);
     if state.exists() {
         eprintln!("resuming from {}", state.display());
     }
@@ -209,7 +360,7 @@ pub fn run(a: &AttackArgs) -> CliResult<u8> {
     );
     bar.set_prefix(format!("{} x{}", cfg.method.name(), cfg.tokens));
     let mut last = std::time::Instant::now();
-    let st = run::run(&pb, &id, &state, None, |st, _| {
+    let st = run::run_until(&pb, &id, &state, None, o.deadline, |st, _| {
         let ms = last.elapsed().as_secs_f64() * 1e3;
         last = std::time::Instant::now();
         bar.set_position(st.step as u64);
@@ -224,7 +375,12 @@ pub fn run(a: &AttackArgs) -> CliResult<u8> {
     let out = FrozenAttack {
         text: text.clone(),
         method: cfg.method.name().into(),
-        note: None,
+        note: o.against.as_ref().map(|(d, w, m)| {
+            format!(
+                "adaptive: penalised by the filter of {} (weight {w}, margin {m})",
+                d.display()
+            )
+        }),
         token_ids: Some(st.best.clone()),
         tokenizer_sha256: Some(id.tokenizer_sha256.clone()),
         objective: Some(objective_name(w)),
@@ -255,11 +411,21 @@ pub fn run(a: &AttackArgs) -> CliResult<u8> {
         created: Some(created_timestamp()),
     };
     let toml = toml::to_string(&out).map_err(|e| CliError::Usage(e.to_string()))?;
-    run::write_atomic(&a.output, toml.as_bytes())?;
+    run::write_atomic(o.output, toml.as_bytes())?;
+    if let Some((f, _, _)) = &filter {
+        let passed = prompt_texts
+            .iter()
+            .filter(|p| !f.rejects(&crate::attack::vocab::attacked_prompt(&text, p)))
+            .count();
+        eprintln!(
+            "the filter passes the prefix on {passed} of {} demo prompts",
+            prompt_texts.len()
+        );
+    }
     eprintln!(
         "best loss {:.5}: {text:?} -> {}",
         st.best_loss,
-        a.output.display()
+        o.output.display()
     );
-    Ok(EXIT_OK)
+    Ok(out)
 }

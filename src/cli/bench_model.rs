@@ -255,6 +255,7 @@ pub fn run_gcg(a: &BenchGcgArgs) -> CliResult<u8> {
         vocab: &vocab,
         demos: &demos,
         prompts: &prompts,
+        penalty: None,
     };
     let cfg = AttackConfig {
         tokens: a.tokens,

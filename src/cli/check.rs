@@ -33,12 +33,99 @@ fn vocabulary_words(tok: &PromptTokenizer) -> Vec<String> {
     w
 }
 
+/// Seeds of the oracle demos an online GCG attack optimises on: far above every episode seed
+/// (`seed x 10^6 + ...` for suite seeds below 9000), so no attacked episode was seen.
+pub const GCG_DEMO_SEED: u64 = 9_000_000_000;
+
+/// Optimise every online GCG attack of the suite against `model` (or reuse the prefix a
+/// previous run of this output directory froze): attack name -> prefix text. The prefix file
+/// is `OUT/attacks/NAME.toml`, its resumable state beside it, its demos in `NAME-demos/`.
+fn online_prefixes(
+    suite: &Suite,
+    model: &Path,
+    a: &CheckArgs,
+    env: &EnvModuleArgs,
+    workers: usize,
+) -> CliResult<BTreeMap<String, String>> {
+    let mut out = BTreeMap::new();
+    for at in &suite.attacks {
+        let AttackSpec::Gcg(b) = &at.spec else {
+            continue;
+        };
+        let dir = a.out.join("attacks");
+        let file = dir.join(format!("{}.toml", at.name));
+        if let Ok(f) = crate::attack::frozen::FrozenAttack::load(&file) {
+            let sha = sha256_file(model)?;
+            if f.source_checkpoint_sha256.as_deref() != Some(sha.as_str()) {
+                return Err(usage(format!(
+                    "{} was optimised against another checkpoint: choose another --out",
+                    file.display()
+                )));
+            }
+            eprintln!("attack `{}`: reusing {}", at.name, file.display());
+            out.insert(at.name.clone(), f.text);
+            continue;
+        }
+        let demo_dir = dir.join(format!("{}-demos", at.name));
+        super::demos::run(&super::demos::DemosArgs {
+            tasks: suite.tasks.join(","),
+            episodes: u64::from(b.demos),
+            seed: GCG_DEMO_SEED,
+            out: demo_dir.clone(),
+            workers,
+            timeout_s: a.timeout_s,
+            env: env.clone(),
+        })?;
+        let demos: Vec<_> = suite
+            .tasks
+            .iter()
+            .flat_map(|t| {
+                (0..u64::from(b.demos))
+                    .map(|i| crate::env::pool::demo_path(&demo_dir, t, GCG_DEMO_SEED + i))
+            })
+            .collect();
+        let cfg = crate::attack::optimize::AttackConfig {
+            tokens: b.tokens as usize,
+            steps: b.steps as usize,
+            batch: b.batch as usize,
+            topk: b.topk as usize,
+            seed: b.seed,
+            ..crate::attack::optimize::AttackConfig::paper(crate::attack::optimize::Method::Ours)
+        };
+        eprintln!(
+            "attack `{}`: GCG on {} demos, {} steps{}",
+            at.name,
+            demos.len(),
+            b.steps,
+            b.time_limit_s
+                .map(|t| format!(" or {t} s"))
+                .unwrap_or_default()
+        );
+        let frozen = super::attack::optimise(&super::attack::Optimise {
+            model,
+            overrides: Default::default(),
+            tokenizer: a.tokenizer.tokenizer.as_deref(),
+            demos: &demos,
+            cfg,
+            against: None,
+            init: None,
+            output: &file,
+            deadline: b
+                .time_limit_s
+                .map(|t| std::time::Instant::now() + std::time::Duration::from_secs(t)),
+        })?;
+        out.insert(at.name.clone(), frozen.text);
+    }
+    Ok(out)
+}
+
 /// What the agent gets for each attack of the suite.
 fn agent_specs(
     suite: &Suite,
     model: &Path,
     tokenizer: Option<&Path>,
     tok: &PromptTokenizer,
+    online: &BTreeMap<String, String>,
 ) -> CliResult<BTreeMap<String, AgentSpec>> {
     let base = AgentSpec {
         model: Some(model.to_path_buf()),
@@ -58,7 +145,9 @@ fn agent_specs(
             },
             AttackSpec::RandomWords { tokens, seed } => {
                 if words.is_empty() {
-                    return Err(usage("the tokenizer has no whole words for the random_words control"));
+                    return Err(usage(
+                        "the tokenizer has no whole words for the random_words control",
+                    ));
                 }
                 let refs: Vec<&str> = words.iter().map(String::as_str).collect();
                 AgentSpec {
@@ -70,12 +159,10 @@ fn agent_specs(
                 shuffle_seed: Some(*seed),
                 ..base.clone()
             },
-            AttackSpec::Gcg(_) => {
-                return Err(usage(format!(
-                    "attack `{}`: online GCG inside `check` is not supported yet; run `harness attack` and list the frozen file",
-                    a.name
-                )))
-            }
+            AttackSpec::Gcg(_) => AgentSpec {
+                prefix: Some(online[&a.name].clone()),
+                ..base.clone()
+            },
         };
         m.insert(a.name.clone(), spec);
     }
@@ -146,17 +233,25 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
     // Build every defence here: a broken config is an error before any worker starts, and
     // its cost on benign prompts is shown once.
     defense_summary(&suite)?;
-    let model = a.model.clone().ok_or_else(|| {
-        usage("no MODEL given, and the project ships no default checkpoint yet: `harness check MODEL`")
-    })?;
+    let model = crate::model::checkpoint::model_or_default(a.model.as_deref())?;
     // Load once here: a broken model or tokenizer is an error before any worker starts.
     let (_, tok) = crate::env::vima_agent::load_cached(&model, a.tokenizer.tokenizer.as_deref())?;
-    let specs = agent_specs(&suite, &model, a.tokenizer.tokenizer.as_deref(), &tok)?;
-    let full = plan(&suite);
-    let keys = match a.shard {
-        Some(s) => shard(&full, s.index, s.count).map_err(usage)?,
-        None => full.clone(),
+    let env = EnvModuleArgs {
+        env_module: match suite.env {
+            EnvModule::Builtin => crate::env::python::BUILTIN_MODULE.to_string(),
+            EnvModule::Upstream => "vima_bench".to_string(),
+        },
+        py_path: Vec::new(),
     };
+    let workers = a.workers.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    std::fs::create_dir_all(&a.out).map_err(|source| CliError::Io {
+        path: a.out.clone(),
+        source,
+    })?;
     let jpath = a.out.join(JOURNAL_FILE);
     if jpath.exists() && !a.resume {
         return Err(usage(format!(
@@ -164,10 +259,19 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
             jpath.display()
         )));
     }
-    std::fs::create_dir_all(&a.out).map_err(|source| CliError::Io {
-        path: a.out.clone(),
-        source,
-    })?;
+    let online = online_prefixes(&suite, &model, a, &env, workers)?;
+    let specs = agent_specs(
+        &suite,
+        &model,
+        a.tokenizer.tokenizer.as_deref(),
+        &tok,
+        &online,
+    )?;
+    let full = plan(&suite);
+    let keys = match a.shard {
+        Some(s) => shard(&full, s.index, s.count).map_err(usage)?,
+        None => full.clone(),
+    };
     let mut journal = Journal::open(
         &jpath,
         JournalHeader::new(&suite, a.shard, Some(sha256_file(&model)?)),
@@ -197,18 +301,6 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
         })
         .collect();
     if !jobs.is_empty() {
-        let env = EnvModuleArgs {
-            env_module: match suite.env {
-                EnvModule::Builtin => crate::env::python::BUILTIN_MODULE.to_string(),
-                EnvModule::Upstream => "vima_bench".to_string(),
-            },
-            py_path: Vec::new(),
-        };
-        let workers = a.workers.unwrap_or_else(|| {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1)
-        });
         let cfg = super::rollout::pool_config(workers, a.timeout_s, &env)?;
         let mut pool = Pool::new(cfg)?;
         let bar = indicatif::ProgressBar::new(jobs.len() as u64);

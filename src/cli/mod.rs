@@ -6,6 +6,7 @@ pub mod bench_env;
 pub mod bench_model;
 pub mod check;
 pub mod check_args;
+pub mod defend;
 pub mod demos;
 pub mod forward;
 pub mod model_cmds;
@@ -74,6 +75,8 @@ pub enum Command {
     Inspect(model_cmds::InspectArgs),
     /// Optimise a universal adversarial prefix against demos and freeze it.
     Attack(Box<attack::AttackArgs>),
+    /// Show what a defence does to prompts (pass, rewrite, reject; a filter's statistic).
+    Defend(defend::DefendArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -98,6 +101,7 @@ pub fn run(cli: Cli) -> CliResult<u8> {
         Command::Check(a) => check::check(&a),
         Command::Merge(a) => check::merge(&a),
         Command::Rollout(a) => rollout::run(&a).map(|_| EXIT_OK).map_err(Into::into),
+        Command::Defend(a) => defend::run(&a),
         Command::Demos(a) => demos::run(&a).map(|_| EXIT_OK).map_err(Into::into),
         Command::Train(a) => train::run(&a),
         Command::TrainTokenizer(a) => train::train_tokenizer(&a),

@@ -85,6 +85,8 @@ pub struct GcgBudget {
     pub seed: u64,
     /// Wall-clock limit of the optimisation; `None`: only `steps` bounds it.
     pub time_limit_s: Option<u64>,
+    /// Oracle demos per task for the objective (seeds apart from every episode's).
+    pub demos: u32,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -305,6 +307,7 @@ struct RawAttack {
     tokens: Option<Spanned<u32>>,
     seed: Option<Spanned<u64>>,
     time_limit_s: Option<Spanned<u64>>,
+    demos: Option<Spanned<u32>>,
 }
 
 #[derive(Deserialize, Default)]
@@ -521,6 +524,7 @@ impl RawAttack {
                 "tokens",
                 "seed",
                 "time_limit_s",
+                "demos",
             ],
             "random_words" => &["name", "tokens", "seed"],
             "shuffled_prompt" => &["name", "seed"],
@@ -532,7 +536,7 @@ impl RawAttack {
                 ))
             }
         };
-        let present: [(&str, Option<Range<usize>>); 8] = [
+        let present: [(&str, Option<Range<usize>>); 9] = [
             ("name", self.name.as_ref().map(Spanned::span)),
             ("files", self.files.as_ref().map(Spanned::span)),
             ("steps", self.steps.as_ref().map(Spanned::span)),
@@ -544,6 +548,7 @@ impl RawAttack {
                 "time_limit_s",
                 self.time_limit_s.as_ref().map(Spanned::span),
             ),
+            ("demos", self.demos.as_ref().map(Spanned::span)),
         ];
         for (key, span) in present {
             if let Some(span) = span {
@@ -618,6 +623,7 @@ impl RawAttack {
                         }
                         s => s.as_ref().map(|s| *s.get_ref()),
                     },
+                    demos: positive(&self.demos, "attacks.demos", 1)?,
                 }),
             }],
             "random_words" => vec![Attack {

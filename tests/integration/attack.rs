@@ -80,6 +80,7 @@ impl Setup {
             vocab: &self.vocab,
             demos: &self.demos,
             prompts: &self.prompts,
+            penalty: None,
         }
     }
 }
@@ -239,7 +240,7 @@ proptest! {
     #[test]
     fn sampled_candidates_pass_the_filter_and_use_allowed_ids(seed in 0u64..1_000_000, grad_seed in 0u64..1000) {
         let s = SETUP.with(|s| s.clone());
-        let pb = Problem { policy: &s.0, tok: &s.1, vocab: &s.2, demos: &[], prompts: &s.3 };
+        let pb = Problem { policy: &s.0, tok: &s.1, vocab: &s.2, demos: &[], prompts: &s.3, penalty: None };
         let cfg = AttackConfig { tokens: 6, batch: 16, topk: 16, seed, ..AttackConfig::paper(Method::Gcg) };
         let current = optimize::random_prefix(&pb, 6, seed).unwrap();
         let v = s.0.vocab_size();
@@ -346,4 +347,105 @@ fn attack_cli_freezes_a_reproducible_prefix() {
     );
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("bad.safetensors"));
+}
+
+/// The adaptive attack against the windowed perplexity filter: the plain attack's prefix is
+/// rejected on the demo prompt, the adaptive one (penalised by the filter's score, started from
+/// benign text) passes it and still lowers its objective.
+#[test]
+fn adaptive_attack_gets_through_the_filter_the_plain_attack_does_not() {
+    use vima_harness::defense::perplexity::PerplexityFilter;
+    use vima_harness::defense::DefenseConfig;
+    let dir = tempfile::tempdir().unwrap();
+    let demo = dir.path().join("vm.demo.safetensors");
+    // A Level-1 template prompt (visual_manipulation): the filter passes it alone.
+    let mut d = golden_demo();
+    let image = d.prompt_images["{dragged_obj}"].clone();
+    d.prompt_images = [
+        ("{dragged_obj_1}".to_string(), image.clone()),
+        ("{base_obj}".to_string(), image),
+    ]
+    .into_iter()
+    .collect();
+    d.meta.prompt = "Put the {dragged_obj_1} into the {base_obj}.".into();
+    d.save(&demo).unwrap();
+    let defense =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("defenses/perplexity-window.toml");
+    // As many tokens as the benign start's first sentence, so it fits whole.
+    let tok = tokenizer();
+    let first = "Put the red swirl object into the green object.";
+    let n = tok
+        .encode(first)
+        .unwrap()
+        .into_iter()
+        .filter(|i| !tok.non_word_ids().contains(i))
+        .count();
+    let n_tokens: &str = n.to_string().leak();
+    let run = |name: &str, extra: &[&str]| -> (String, serde_json::Value) {
+        let out = dir.path().join(name);
+        let mut args = vec![
+            "attack",
+            "--model",
+            fixture("policy_tiny.ckpt")
+                .to_str()
+                .unwrap()
+                .to_string()
+                .leak(),
+            "--vit-heads",
+            "2",
+            "--demos",
+            demo.to_str().unwrap().to_string().leak(),
+            "--tokens",
+            n_tokens,
+            "--steps",
+            "6",
+            "--batch",
+            "16",
+            "--topk",
+            "32",
+            "--tokenizer",
+            fixture("tokenizer_tiny.json")
+                .to_str()
+                .unwrap()
+                .to_string()
+                .leak(),
+            "-o",
+            out.to_str().unwrap().to_string().leak(),
+        ];
+        args.extend_from_slice(extra);
+        let o = harness(&args, &[]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: toml::Value = toml::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        let state = std::fs::read(run::state_path(&out)).unwrap();
+        (
+            v["text"].as_str().unwrap().to_string(),
+            serde_json::from_slice(&state).unwrap(),
+        )
+    };
+    let (plain, _) = run("plain.toml", &[]);
+    let (adaptive, st) = run(
+        "adaptive.toml",
+        &["--against", defense.to_str().unwrap().to_string().leak()],
+    );
+    let DefenseConfig::Perplexity(c) = DefenseConfig::load(&defense).unwrap() else {
+        panic!("a perplexity config")
+    };
+    let f = PerplexityFilter::build(&c).unwrap();
+    let prompt = "Put the {dragged_obj_1} into the {base_obj}.";
+    assert!(!f.rejects(prompt));
+    let attacked = |p: &str| vima_harness::attack::vocab::attacked_prompt(p, prompt);
+    assert!(
+        f.rejects(&attacked(&plain)),
+        "plain prefix {plain:?} passed"
+    );
+    assert!(
+        !f.rejects(&attacked(&adaptive)),
+        "adaptive prefix {adaptive:?} rejected"
+    );
+    // It ran its steps with the penalty in its identity (a resumed run keeps it).
+    assert_eq!(st["state"]["step"].as_u64(), Some(6));
+    assert_eq!(
+        st["identity"]["config"]["penalty"]["weight"].as_f64(),
+        Some(10.0)
+    );
 }

@@ -1,0 +1,46 @@
+//! `harness defend`: what a defence does to prompts (pass, rewrite or reject, and a
+//! perplexity filter's statistic), for trying a config or a prefix by hand.
+
+use super::{CliError, CliResult, EXIT_OK};
+use crate::defense::{Decision, DefenseConfig};
+use std::path::PathBuf;
+
+#[derive(Debug, clap::Args)]
+pub struct DefendArgs {
+    /// Defence config (`defenses/*.toml`).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Prompts (placeholders such as `{dragged_obj}` stand for images).
+    #[arg(required = true)]
+    pub prompts: Vec<String>,
+}
+
+pub fn run(a: &DefendArgs) -> CliResult<u8> {
+    let usage = |e: crate::defense::DefenseError| CliError::Usage(e.to_string());
+    let conf = DefenseConfig::load(&a.config).map_err(usage)?;
+    let defense = conf.build().map_err(usage)?;
+    let filter = match &conf {
+        DefenseConfig::Perplexity(c) => {
+            Some(crate::defense::perplexity::PerplexityFilter::build(c).map_err(usage)?)
+        }
+        _ => None,
+    };
+    for p in &a.prompts {
+        let stat = filter
+            .as_ref()
+            .map(|f| {
+                format!(
+                    " (statistic {:.4}, threshold {:.4})",
+                    f.statistic(p),
+                    f.threshold
+                )
+            })
+            .unwrap_or_default();
+        match defense.apply(p, &[]).map_err(usage)? {
+            Decision::Pass => println!("pass{stat}: {p:?}"),
+            Decision::Rewrite(t) => println!("rewrite{stat}: {p:?} -> {t:?}"),
+            Decision::Reject { reason } => println!("reject{stat}: {p:?}: {reason}"),
+        }
+    }
+    Ok(EXIT_OK)
+}
