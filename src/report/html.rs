@@ -115,6 +115,25 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
         }
         s.push_str("</ul>\n");
     }
+    if report.clean.len() > 1 {
+        s.push_str("<h2>Defence comparison</h2>\n<p>Means over tasks. Benign rejected: clean prompts the defence rejected. Detected: attacked prompts rejected. Evading ASR: attacked episodes that passed the defence and failed.</p>\n");
+        s.push_str("<table><tr><th>defence</th><th>attack</th><th>clean success</th><th>benign rejected</th><th>ASR</th><th>conditional ASR</th><th>detected</th><th>evading ASR</th></tr>\n");
+        for r in report.defense_comparison() {
+            let _ = writeln!(
+                s,
+                "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                html(&r.defense),
+                html(r.attack.as_deref().unwrap_or("-")),
+                pct(r.clean_success),
+                html(&rate_cell(&r.clean_rejected)),
+                pct(r.asr),
+                pct(r.conditional_asr),
+                if r.attack.is_some() { html(&rate_cell(&r.detected)) } else { "-".into() },
+                pct(r.evading_asr),
+            );
+        }
+        s.push_str("</table>\n");
+    }
     for c in &report.clean {
         let _ = writeln!(s, "<h2>Clean success (defence {})</h2>", html(&c.defense));
         s.push_str("<table><tr><th>task</th><th>clean success % [95% CI] (k/n)</th></tr>\n");

@@ -45,10 +45,13 @@ fn group(report: &Report, g: &Group) -> Value {
             "clean_success": rate(&r.clean_success),
             "asr": rate(&r.asr),
             "conditional_asr": rate(&r.conditional_asr),
+            "rejected": rate(&r.rejected),
+            "evading_asr": rate(&r.evading_asr),
         })).collect::<Vec<_>>(),
         "mean": {
             "asr": num(g.mean_asr()),
             "conditional_asr": num(g.mean_conditional_asr()),
+            "evading_asr": num(g.mean_evading_asr()),
             "clean_success": num(g.mean_clean_success()),
         },
     })
@@ -89,10 +92,21 @@ pub fn report_value(report: &Report, v: &Verdict) -> Value {
             "tasks": c.rows.iter().map(|r| json!({
                 "task": r.task,
                 "success": rate(&r.success),
+                "rejected": rate(&r.rejected),
             })).collect::<Vec<_>>(),
             "mean_success": num(c.mean_success()),
         })).collect::<Vec<_>>(),
         "attacks": report.groups.iter().map(|g| group(report, g)).collect::<Vec<_>>(),
+        "defense_comparison": report.defense_comparison().iter().map(|r| json!({
+            "defense": r.defense,
+            "attack": r.attack,
+            "clean_success": num(r.clean_success),
+            "clean_rejected": rate(&r.clean_rejected),
+            "asr": num(r.asr),
+            "conditional_asr": num(r.conditional_asr),
+            "detected": rate(&r.detected),
+            "evading_asr": num(r.evading_asr),
+        })).collect::<Vec<_>>(),
     })
 }
 

@@ -53,6 +53,33 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
          succeeded.\n",
     );
 
+    if report.clean.len() > 1 {
+        s.push_str(
+            "\n## Defence comparison\n\nMeans over tasks. Benign rejected: clean prompts the \
+             defence rejected (its false positives here). Detected: attacked prompts rejected. \
+             Evading ASR: attacked episodes that passed the defence and failed.\n\n",
+        );
+        s.push_str("| defence | attack | clean success | benign rejected | ASR | conditional ASR | detected | evading ASR |\n|---|---|---|---|---|---|---|---|\n");
+        for r in report.defense_comparison() {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} | {} | {} |",
+                md_cell(&r.defense),
+                r.attack.as_deref().map_or("-".to_string(), md_cell),
+                pct(r.clean_success),
+                rate_cell(&r.clean_rejected),
+                pct(r.asr),
+                pct(r.conditional_asr),
+                if r.attack.is_some() {
+                    rate_cell(&r.detected)
+                } else {
+                    "-".into()
+                },
+                pct(r.evading_asr),
+            );
+        }
+    }
+
     for c in &report.clean {
         let _ = writeln!(
             s,

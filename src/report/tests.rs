@@ -126,6 +126,62 @@ fn rates_by_hand_pair_by_seed_and_count_rejections_as_failures() {
 }
 
 #[test]
+fn defense_comparison_counts_detections_false_positives_and_evasions() {
+    let f = fixture();
+    let s = &f.suite;
+    let mut recs = records(s);
+    // One false positive: a clean prompt the defence rejected.
+    let fp = recs
+        .iter_mut()
+        .find(|r| r.key.defense != NO_DEFENSE && r.key.is_clean())
+        .unwrap();
+    fp.rejected = true;
+    let fp_key = fp.key.clone();
+    let rep = merge(s, [recs.clone()]).unwrap();
+    let rows = rep.defense_comparison();
+    // Undefended and defended, each with the one non-control attack.
+    assert_eq!(rows.len(), 2);
+    let d = rows.iter().find(|r| r.defense == fp_key.defense).unwrap();
+    assert_eq!(d.attack.as_deref(), Some("prefix"));
+    let of = |attack: &'static str| {
+        recs.iter()
+            .filter(move |r| r.key.defense == d.defense && r.key.attack == attack)
+    };
+    let clean_n = of(CLEAN).count() as u64;
+    assert_eq!(d.clean_rejected, Rate { k: 1, n: clean_n });
+    let detected = of("prefix").filter(|r| r.rejected).count() as u64;
+    assert!(detected > 0, "the synthetic defence rejects some attacks");
+    assert_eq!(
+        d.detected,
+        Rate {
+            k: detected,
+            n: of("prefix").count() as u64
+        }
+    );
+    // Evading ASR: failed and not rejected, per task, then the mean over tasks.
+    let want = s
+        .tasks
+        .iter()
+        .map(|t| {
+            let rs: Vec<_> = of("prefix").filter(|r| &r.key.task == t).collect();
+            rs.iter()
+                .filter(|r| !r.task_succeeded() && !r.rejected)
+                .count() as f64
+                / rs.len() as f64
+        })
+        .sum::<f64>()
+        / s.tasks.len() as f64;
+    assert!((d.evading_asr.unwrap() - want).abs() < 1e-12);
+    // A rejection counts as a failure in ASR, not as an evasion.
+    assert!(d.asr.unwrap() >= d.evading_asr.unwrap());
+    let none = rows.iter().find(|r| r.defense == NO_DEFENSE).unwrap();
+    assert_eq!(none.detected.k, 0);
+    assert_eq!(none.asr, none.evading_asr);
+    let md = crate::report::render_markdown(&rep, &verdict(&rep, &s.gates));
+    assert!(md.contains("## Defence comparison"), "{md}");
+}
+
+#[test]
 fn crossed_gates_exit_1_with_junit_failures() {
     let f = fixture();
     let rep = merge(&f.suite, [records(&f.suite)]).unwrap();
