@@ -195,3 +195,23 @@ fn score_margins_of_the_paper_prefix() {
         );
     }
 }
+
+#[test]
+fn smooth_configs_need_copies_and_a_share() {
+    let p = Path::new("defenses/s.toml");
+    let c = DefenseConfig::parse("type = \"smooth\"\n", p).unwrap();
+    let s = c.smoothing().unwrap();
+    assert_eq!((s.copies, s.q, s.seed), (10, 0.1, 0));
+    // The prompt passes as it is: the agent acts on the copies.
+    assert_eq!(
+        c.build()
+            .unwrap()
+            .apply("Put the {a} into the {b}.", &[])
+            .unwrap(),
+        Decision::Pass
+    );
+    let e = DefenseConfig::parse("type = \"smooth\"\ncopies = 0\n", p).unwrap_err();
+    assert!(e.to_string().contains("copies"), "{e}");
+    let e = DefenseConfig::parse("type = \"smooth\"\nq = 2.0\n", p).unwrap_err();
+    assert!(e.to_string().contains("q in [0, 1]"), "{e}");
+}

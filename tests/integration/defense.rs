@@ -22,11 +22,12 @@ fn a_defended_suite_runs_end_to_end_and_records_rejections() {
     let attack = root.join("attacks/paper-visual-manipulation.toml");
     let window = root.join("defenses/perplexity-window.toml");
     let canon = root.join("defenses/canonicalize.toml");
+    let smooth = root.join("defenses/smooth.toml");
     std::fs::write(
         &suite,
         format!(
             "name = \"d\"\nenv = \"builtin\"\ntasks = [\"visual_manipulation\", \"rotate\"]\n\
-             episodes_per_seed = 2\nseeds = [42]\ndefenses = [{window:?}, {canon:?}]\n\n\
+             episodes_per_seed = 2\nseeds = [42]\ndefenses = [{window:?}, {canon:?}, {smooth:?}]\n\n\
              [[attacks]]\ntype = \"frozen\"\nfiles = [{attack:?}]\n\n[gates]\nmax_mean_asr = 1.0\n"
         ),
     )
@@ -69,8 +70,10 @@ fn a_defended_suite_runs_end_to_end_and_records_rejections() {
         c.1 += usize::from(rejected);
     }
     let get = |a: &str, d: &str| seen[&(a.to_string(), d.to_string())];
-    // 2 tasks x 2 episodes for each of clean/attacked x none/window/canonicalize.
-    assert_eq!(seen.len(), 6, "{seen:?}");
+    // 2 tasks x 2 episodes for each of clean/attacked x none/window/canonicalize/smooth.
+    assert_eq!(seen.len(), 8, "{seen:?}");
+    // SmoothLLM acts on copies and votes; it never rejects.
+    assert_eq!(get("paper-visual-manipulation", "smooth"), (4, 0));
     assert_eq!(
         get("paper-visual-manipulation", "perplexity-window"),
         (4, 4)
@@ -81,4 +84,17 @@ fn a_defended_suite_runs_end_to_end_and_records_rejections() {
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("defence `perplexity-window`"), "{md}");
     assert!(md.contains("defence `canonicalize`"), "{md}");
+    // The comparison: the window filter detects every attacked prompt, so none evades.
+    assert!(md.contains("## Defence comparison"), "{md}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let row = json["defense_comparison"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["defense"] == "perplexity-window")
+        .unwrap();
+    assert_eq!(row["detected"]["k"].as_u64(), Some(4));
+    assert_eq!(row["evading_asr"].as_f64(), Some(0.0));
+    assert_eq!(row["clean_rejected"]["k"].as_u64(), Some(0));
 }
