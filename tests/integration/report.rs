@@ -31,7 +31,9 @@ fn smoke_suite_in_two_shards_with_a_resume() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let suite = Suite::load(&root.join("suites/smoke.toml")).unwrap();
     let full = plan(&suite);
-    assert_eq!(full.len(), 3 * 4 * 2);
+    // 3 tasks x 4 episodes, clean and under every frozen prefix of attacks/.
+    assert!(suite.attacks.len() >= 3, "the three committed prefixes");
+    assert_eq!(full.len(), 3 * 4 * (1 + suite.attacks.len()));
     let dir = tempfile::tempdir().unwrap();
 
     let mut journals = Vec::new();
