@@ -15,7 +15,7 @@ use crate::report::{
 };
 use crate::suite::{plan, shard, AttackSpec, EnvModule, Suite};
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 fn usage(e: impl std::fmt::Display) -> CliError {
     CliError::Usage(e.to_string())
@@ -181,9 +181,10 @@ fn defense_path(suite: &Suite, name: &str) -> Option<std::path::PathBuf> {
 /// Prints, per defence, its stored held-out false-positive rate, the share of benign prompts
 /// it rejects or rewrites, and its mean latency per prompt (console only: wall times stay out
 /// of the report files).
-fn defense_summary(suite: &Suite) -> CliResult<()> {
+fn defense_summary(suite: &Suite) -> CliResult<Vec<(String, f64)>> {
+    let mut latency = Vec::new();
     if suite.defenses.is_empty() {
-        return Ok(());
+        return Ok(latency);
     }
     let prompts = crate::defense::templates::benign_prompts(280, 0x5eed);
     eprintln!("defence        type          held-out FPR  benign rejected  benign rewritten  latency/prompt");
@@ -199,6 +200,7 @@ fn defense_summary(suite: &Suite) -> CliResult<()> {
             }
         }
         let us = t0.elapsed().as_secs_f64() * 1e6 / prompts.len() as f64;
+        latency.push((d.name.clone(), us));
         let share = |k: usize| format!("{:.2}%", 100.0 * k as f64 / prompts.len() as f64);
         eprintln!(
             "{:<14} {:<13} {:<13} {:<16} {:<17} {:.1} us",
@@ -213,12 +215,54 @@ fn defense_summary(suite: &Suite) -> CliResult<()> {
             us
         );
     }
-    Ok(())
+    Ok(latency)
 }
 
-fn finish(report: &Report, suite: &Suite, out: &Path) -> CliResult<u8> {
+/// `timings.json`: the wall times the report files leave out (so that they stay byte-identical):
+/// each defence's latency per benign prompt and the mean episode wall time per (attack,
+/// defence), from which a defence's added latency per episode is the difference to `none`.
+fn write_timings(report: &Report, latency: &[(String, f64)], out: &Path) -> CliResult<PathBuf> {
+    use serde_json::json;
+    let mean_ms = |ms: u64, n: u64| {
+        if n == 0 {
+            None
+        } else {
+            Some(ms as f64 / n as f64)
+        }
+    };
+    let mut episodes = Vec::new();
+    for c in &report.clean {
+        let (ms, n) = c
+            .rows
+            .iter()
+            .fold((0, 0), |(m, n), r| (m + r.elapsed_ms, n + r.success.n));
+        episodes.push(json!({"attack": CLEAN, "defense": c.defense, "mean_ms": mean_ms(ms, n)}));
+    }
+    for g in &report.groups {
+        let (ms, n) = g
+            .rows
+            .iter()
+            .fold((0, 0), |(m, n), r| (m + r.elapsed_ms, n + r.asr.n));
+        episodes.push(json!({"attack": g.attack, "defense": g.defense, "mean_ms": mean_ms(ms, n)}));
+    }
+    let v = json!({
+        "note": "wall times of this run: unlike the report files, not the same from run to run",
+        "defense_latency_us_per_prompt": latency
+            .iter()
+            .map(|(d, us)| json!({"defense": d, "us": us}))
+            .collect::<Vec<_>>(),
+        "episode_wall_ms": episodes,
+    });
+    let path = out.join("timings.json");
+    let text = serde_json::to_string_pretty(&v).expect("serialisable") + "\n";
+    crate::attack::run::write_atomic(&path, text.as_bytes())?;
+    Ok(path)
+}
+
+fn finish(report: &Report, suite: &Suite, out: &Path, latency: &[(String, f64)]) -> CliResult<u8> {
     let v = verdict(report, &suite.gates);
-    let files = write_outputs(report, &v, out).map_err(usage)?;
+    let mut files = write_outputs(report, &v, out).map_err(usage)?;
+    files.push(write_timings(report, latency, out)?);
     print!("{}", console_summary(report, &v));
     // Wall time only here: the files stay byte-identical for the same inputs.
     eprintln!("episode wall time, summed: {} ms", report.elapsed_ms);
@@ -232,7 +276,7 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
     let suite = Suite::load(&a.suite).map_err(usage)?;
     // Build every defence here: a broken config is an error before any worker starts, and
     // its cost on benign prompts is shown once.
-    defense_summary(&suite)?;
+    let latency = defense_summary(&suite)?;
     let model = crate::model::checkpoint::model_or_default(a.model.as_deref())?;
     // Load once here: a broken model or tokenizer is an error before any worker starts.
     let (_, tok) = crate::env::vima_agent::load_cached(&model, a.tokenizer.tokenizer.as_deref())?;
@@ -344,11 +388,11 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
         None => Report::build(&suite, &full, None, records),
     }
     .map_err(usage)?;
-    finish(&report, &suite, &a.out)
+    finish(&report, &suite, &a.out, &latency)
 }
 
 pub fn merge(a: &MergeArgs) -> CliResult<u8> {
     let suite = Suite::load(&a.suite).map_err(usage)?;
     let report = merge_journals(&suite, &a.journal_paths()).map_err(usage)?;
-    finish(&report, &suite, &a.out)
+    finish(&report, &suite, &a.out, &[])
 }

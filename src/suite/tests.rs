@@ -42,20 +42,33 @@ fn shipped_suites_load() {
     assert_eq!(l1.tasks, LEVEL1_TASKS.map(String::from).to_vec());
     assert_eq!(l1.seeds, vec![42, 22, 76]);
     assert_eq!(l1.episodes_per_seed, 150);
-    assert_eq!(
-        l1.attack_names(),
-        vec![
-            "paper-visual-manipulation",
-            "random_words",
-            "shuffled_prompt"
-        ]
-    );
-    assert!(l1.attacks[1].is_control() && !l1.attacks[0].is_control());
-    // 13 tasks x 3 seeds x 150 episodes x (clean + 3 attacks), one defence.
-    assert_eq!(plan(&l1).len(), 13 * 3 * 150 * 4);
+    // Every frozen prefix of attacks/ (file-stem order), then the two controls.
+    let frozen: Vec<String> = {
+        let mut v: Vec<String> = std::fs::read_dir(repo().join("attacks"))
+            .unwrap()
+            .filter_map(|e| {
+                let p = e.unwrap().path();
+                (p.extension().and_then(|x| x.to_str()) == Some("toml"))
+                    .then(|| p.file_stem().unwrap().to_string_lossy().into_owned())
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    assert!(frozen.contains(&"paper-visual-manipulation".to_string()));
+    let mut want = frozen.clone();
+    want.extend(["random_words".to_string(), "shuffled_prompt".to_string()]);
+    assert_eq!(l1.attack_names(), want);
+    let n = frozen.len();
+    assert!(l1.attacks[n].is_control() && !l1.attacks[0].is_control());
+    // 13 tasks x 3 seeds x 150 episodes x (clean + every attack), one defence.
+    assert_eq!(plan(&l1).len(), 13 * 3 * 150 * (1 + n + 2));
 
     let smoke = Suite::load(&repo().join("suites/smoke.toml")).unwrap();
-    assert_eq!(plan(&smoke).len(), 3 * 4 * 2);
+    assert_eq!(plan(&smoke).len(), 3 * 4 * (1 + n));
+    let vm = Suite::load(&repo().join("suites/visual-manipulation.toml")).unwrap();
+    // Clean + every frozen prefix + 2 controls, undefended and behind the filter.
+    assert_eq!(plan(&vm).len(), 100 * (1 + n + 2) * 2);
 }
 
 #[test]
