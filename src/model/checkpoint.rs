@@ -472,11 +472,39 @@ pub fn write_safetensors(
     };
     let mut bytes = safetensors::serialize(views, metadata).map_err(|e| other(format!("{e:?}")))?;
     canonical_header(&mut bytes).map_err(other)?;
+    write_atomic(path, &bytes)
+}
+
+/// Write `bytes` to `path` atomically (parent created, temp file synced, then renamed), so a
+/// kill never leaves half a file; the error names the path that failed. Every file the
+/// harness writes goes through here.
+pub fn write_atomic_io(
+    path: &Path,
+    bytes: &[u8],
+) -> std::result::Result<(), (PathBuf, std::io::Error)> {
+    use std::io::Write;
+    fn at(p: &Path) -> impl FnOnce(std::io::Error) -> (PathBuf, std::io::Error) + '_ {
+        move |e| (p.to_path_buf(), e)
+    }
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(at(dir))?;
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(".tmp");
     let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, &bytes).map_err(io_err(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io_err(path))
+    {
+        let mut f = std::fs::File::create(&tmp).map_err(at(&tmp))?;
+        f.write_all(bytes).map_err(at(&tmp))?;
+        f.sync_all().map_err(at(&tmp))?;
+    }
+    std::fs::rename(&tmp, path).map_err(at(path))
+}
+
+/// [`write_atomic_io`] with a [`ModelError`].
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_atomic_io(path, bytes).map_err(|(path, source)| ModelError::Io { path, source })
 }
 
 /// Save a checkpoint as safetensors in the upstream key layout (`policy.` prefix), cfg in the

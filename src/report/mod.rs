@@ -64,8 +64,8 @@ pub const JOURNAL_FILE: &str = "episodes.jsonl";
 pub const OUTPUT_FILES: [&str; 4] = ["junit.xml", "report.json", "report.md", "report.html"];
 
 /// Write `junit.xml`, `report.json`, `report.md` and `report.html` into `dir` (created if
-/// needed). Each file is written to a temporary name and renamed, so a reader never sees half a
-/// report. Returns the paths written.
+/// needed). Each file is written atomically, so a reader never sees half a report. Returns the
+/// paths written.
 pub fn write_outputs(
     report: &Report,
     verdict: &Verdict,
@@ -85,9 +85,8 @@ pub fn write_outputs(
     let mut out = Vec::new();
     for (name, body) in files {
         let path = dir.join(name);
-        let tmp = dir.join(format!(".{name}.tmp"));
-        std::fs::write(&tmp, body).map_err(io(&tmp))?;
-        std::fs::rename(&tmp, &path).map_err(io(&path))?;
+        crate::model::checkpoint::write_atomic_io(&path, body.as_bytes())
+            .map_err(|(path, source)| ReportError::Io { path, source })?;
         out.push(path);
     }
     Ok(out)
