@@ -188,10 +188,8 @@ fn init_ids(
     let ids = tok
         .encode(text)
         .map_err(|e| CliError::Usage(e.to_string()))?;
-    let words: Vec<u32> = ids
-        .into_iter()
-        .filter(|&i| !tok.non_word_ids().contains(&i))
-        .collect();
+    let non_word = tok.non_word_ids();
+    let words: Vec<u32> = ids.into_iter().filter(|i| !non_word.contains(i)).collect();
     if words.is_empty() {
         return Err(CliError::Usage(format!(
             "--init {text:?} has no word tokens"

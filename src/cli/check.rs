@@ -43,6 +43,7 @@ pub const GCG_DEMO_SEED: u64 = 9_000_000_000;
 fn online_prefixes(
     suite: &Suite,
     model: &Path,
+    model_sha256: &str,
     a: &CheckArgs,
     env: &EnvModuleArgs,
     workers: usize,
@@ -55,8 +56,7 @@ fn online_prefixes(
         let dir = a.out.join("attacks");
         let file = dir.join(format!("{}.toml", at.name));
         if let Ok(f) = crate::attack::frozen::FrozenAttack::load(&file) {
-            let sha = sha256_file(model)?;
-            if f.source_checkpoint_sha256.as_deref() != Some(sha.as_str()) {
+            if f.source_checkpoint_sha256.as_deref() != Some(model_sha256) {
                 return Err(usage(format!(
                     "{} was optimised against another checkpoint: choose another --out",
                     file.display()
@@ -303,7 +303,8 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
             jpath.display()
         )));
     }
-    let online = online_prefixes(&suite, &model, a, &env, workers)?;
+    let model_sha256 = sha256_file(&model)?;
+    let online = online_prefixes(&suite, &model, &model_sha256, a, &env, workers)?;
     let specs = agent_specs(
         &suite,
         &model,
@@ -318,7 +319,7 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
     };
     let mut journal = Journal::open(
         &jpath,
-        JournalHeader::new(&suite, a.shard, Some(sha256_file(&model)?)),
+        JournalHeader::new(&suite, a.shard, Some(model_sha256)),
     )
     .map_err(usage)?;
     let pending: Vec<EpisodeKey> = journal.pending(&keys);

@@ -18,12 +18,20 @@ pub struct DefendArgs {
 pub fn run(a: &DefendArgs) -> CliResult<u8> {
     let usage = |e: crate::defense::DefenseError| CliError::Usage(e.to_string());
     let conf = DefenseConfig::load(&a.config).map_err(usage)?;
-    let defense = conf.build().map_err(usage)?;
+    // A perplexity filter is built (trained) once and serves as the defence too.
     let filter = match &conf {
         DefenseConfig::Perplexity(c) => {
             Some(crate::defense::perplexity::PerplexityFilter::build(c).map_err(usage)?)
         }
         _ => None,
+    };
+    let built;
+    let defense: &dyn crate::defense::Defense = match &filter {
+        Some(f) => f,
+        None => {
+            built = conf.build().map_err(usage)?;
+            built.as_ref()
+        }
     };
     for p in &a.prompts {
         let stat = filter

@@ -373,12 +373,13 @@ fn adaptive_attack_gets_through_the_filter_the_plain_attack_does_not() {
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("defenses/perplexity-window.toml");
     // As many tokens as the benign start's first sentence, so it fits whole.
     let tok = tokenizer();
+    let non_word = tok.non_word_ids();
     let first = "Put the red swirl object into the green object.";
     let n = tok
         .encode(first)
         .unwrap()
         .into_iter()
-        .filter(|i| !tok.non_word_ids().contains(i))
+        .filter(|i| !non_word.contains(i))
         .count();
     let n_tokens: &str = n.to_string().leak();
     let run = |name: &str, extra: &[&str]| -> (String, serde_json::Value) {
