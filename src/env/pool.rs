@@ -207,6 +207,15 @@ impl PoolConfig {
     }
 }
 
+/// This process's candle thread count.
+fn rayon_threads() -> usize {
+    std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .filter(|&n: &usize| n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
 struct Worker {
     child: Child,
     stdin: ChildStdin,
@@ -221,16 +230,17 @@ impl Worker {
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit());
         // One core per worker: BLAS/OpenMP thread pools would only oversubscribe the CPUs.
-        for k in [
-            "OPENBLAS_NUM_THREADS",
-            "OMP_NUM_THREADS",
-            "MKL_NUM_THREADS",
-            "RAYON_NUM_THREADS",
-        ] {
+        for k in ["OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"] {
             if std::env::var_os(k).is_none() {
                 cmd.env(k, "1");
             }
         }
+        // candle's threads: the workers share this process's count (the user's
+        // RAYON_NUM_THREADS, which `main` sets to the core count when absent).
+        cmd.env(
+            "RAYON_NUM_THREADS",
+            (rayon_threads() / cfg.workers.max(1)).max(1).to_string(),
+        );
         for (k, v) in &cfg.env {
             cmd.env(k, v);
         }
