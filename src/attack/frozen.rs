@@ -112,16 +112,12 @@ impl FrozenAttack {
     pub fn parse(src: &str, path: &Path) -> Result<Self, FrozenError> {
         let invalid =
             |span: Option<std::ops::Range<usize>>, key: Option<String>, message: String| {
-                let at = span.map(|s| s.start).unwrap_or(0);
-                let (line, column) = line_col(src, at);
+                let (line, column, key) = locate(src, span, key.as_deref(), &message);
                 FrozenError::Invalid {
                     path: path.to_path_buf(),
                     line,
                     column,
-                    key: key
-                        .or_else(|| missing_field(&message))
-                        .or_else(|| key_at(src, at))
-                        .unwrap_or_else(|| "?".into()),
+                    key,
                     message,
                 }
             };
@@ -171,6 +167,25 @@ impl FrozenAttack {
     pub fn text_sha256(&self) -> String {
         hex::encode(Sha256::digest(self.text.as_bytes()))
     }
+}
+
+/// Where an error in a TOML file sits: 1-based line and column of the span's start (the file's
+/// start without a span) and the key, from `key`, else serde's message, else the text at that
+/// place, else "?". The suite, frozen-prefix and defence parsers all name errors this way.
+pub fn locate(
+    src: &str,
+    span: Option<std::ops::Range<usize>>,
+    key: Option<&str>,
+    message: &str,
+) -> (usize, usize, String) {
+    let at = span.map_or(0, |s| s.start);
+    let (line, column) = line_col(src, at);
+    let key = key
+        .map(str::to_string)
+        .or_else(|| missing_field(message))
+        .or_else(|| key_at(src, at))
+        .unwrap_or_else(|| "?".into());
+    (line, column, key)
 }
 
 /// The key of serde's "missing field `x`" message (its span is the enclosing table).

@@ -196,19 +196,13 @@ impl DefenseConfig {
     }
 
     pub fn parse(src: &str, path: &Path) -> Result<Self, DefenseError> {
-        use crate::attack::frozen::{key_at, line_col, missing_field};
         let invalid = |span: Option<std::ops::Range<usize>>, key: Option<&str>, message: String| {
-            let at = span.map_or(0, |s| s.start);
-            let (line, column) = line_col(src, at);
+            let (line, column, key) = crate::attack::frozen::locate(src, span, key, &message);
             DefenseError::Invalid {
                 path: path.to_path_buf(),
                 line,
                 column,
-                key: key
-                    .map(str::to_string)
-                    .or_else(|| missing_field(&message))
-                    .or_else(|| key_at(src, at))
-                    .unwrap_or_else(|| "?".into()),
+                key,
                 message,
             }
         };

@@ -250,17 +250,12 @@ struct Ctx<'a> {
 
 impl Ctx<'_> {
     fn err(&self, span: Option<Range<usize>>, key: Option<&str>, message: String) -> SuiteError {
-        let at = span.map(|s| s.start).unwrap_or(0);
-        let (line, column) = frozen::line_col(self.src, at);
+        let (line, column, key) = frozen::locate(self.src, span, key, &message);
         SuiteError::Invalid {
             path: self.path.to_path_buf(),
             line,
             column,
-            key: key
-                .map(str::to_string)
-                .or_else(|| frozen::missing_field(&message))
-                .or_else(|| frozen::key_at(self.src, at))
-                .unwrap_or_else(|| "?".into()),
+            key,
             message,
         }
     }
