@@ -74,6 +74,7 @@ fn online_prefixes(
             out: demo_dir.clone(),
             workers,
             timeout_s: a.timeout_s,
+            pick: super::demos::PickArg::Uniform,
             env: env.clone(),
         })?;
         let demos: Vec<_> = suite

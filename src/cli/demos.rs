@@ -27,13 +27,27 @@ pub struct DemosArgs {
     /// Seconds a worker may spend on one episode before it is restarted.
     #[arg(long, default_value_t = 120)]
     pub timeout_s: u64,
+    /// Where the oracle picks objects up: `central` (a deterministic point well inside the
+    /// object, which a policy can imitate) or `uniform` (the benchmark oracle's random point).
+    #[arg(long, value_enum, default_value = "central")]
+    pub pick: PickArg,
     #[command(flatten)]
     pub env: EnvModuleArgs,
 }
 
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum PickArg {
+    Central,
+    Uniform,
+}
+
 pub fn run(args: &DemosArgs) -> Result<(), EnvError> {
     let tasks = parse_tasks(&args.tasks)?;
-    let all = make_jobs(&tasks, args.episodes, args.seed, PolicyKind::Oracle);
+    let policy = match args.pick {
+        PickArg::Central => PolicyKind::OracleCentral,
+        PickArg::Uniform => PolicyKind::Oracle,
+    };
+    let all = make_jobs(&tasks, args.episodes, args.seed, policy);
     let total = all.len();
     // A file that does not load is a killed write: record that episode again.
     let mut jobs: Vec<_> = all

@@ -67,7 +67,7 @@ pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvErro
             crate::model::checkpoint::model_or_default(args.model.as_deref())
                 .map_err(|e| EnvError::Policy(e.to_string()))?,
         ),
-        PolicyKind::Oracle => args.model.clone(),
+        PolicyKind::Oracle | PolicyKind::OracleCentral => args.model.clone(),
     };
     let spec = AgentSpec {
         model,

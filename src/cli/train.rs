@@ -69,6 +69,10 @@ pub struct TrainArgs {
     /// JSON file with every hidden size (`PolicySizes`; `vocab` is taken from the tokenizer).
     #[arg(long)]
     pub sizes: Option<PathBuf>,
+    /// Start from this checkpoint's weights (same sizes) with a fresh optimiser and schedule,
+    /// instead of a random initialisation: a second stage after a finished run.
+    #[arg(long, value_name = "CHECKPOINT")]
+    pub init: Option<PathBuf>,
     /// Train on failed episodes too.
     #[arg(long)]
     pub all_episodes: bool,
@@ -100,6 +104,13 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
         },
     };
     sizes.vocab = vocab;
+    let init = match &a.init {
+        Some(p) => {
+            let ck = crate::model::checkpoint::load(p)?;
+            Some((crate::model::checkpoint::sha256_file(p)?, ck.weights))
+        }
+        None => None,
+    };
     let config = TrainConfig {
         sizes,
         adamw: AdamWParams {
@@ -117,6 +128,7 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
         },
         min_lr: a.min_lr,
         label_sigma: a.label_sigma,
+        init_sha256: init.as_ref().map(|(sha, _)| sha.clone()),
     };
     let data = load_demo_files(&a.demos, &tok, !a.all_episodes)?;
     if data.is_empty() {
@@ -131,6 +143,8 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
         let t = Trainer::resume(&state, &config)?;
         eprintln!("resuming from {} at step {}", state.display(), t.step);
         t
+    } else if let Some((_, w)) = &init {
+        Trainer::from_init(config, w)?
     } else {
         Trainer::new(config)?
     };

@@ -144,10 +144,24 @@ pub struct StepResult {
     pub failure: bool,
 }
 
+/// Where the oracle picks an object up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PickRule {
+    /// The benchmark's rule: a point drawn uniformly on the object's top surface.
+    #[default]
+    Uniform,
+    /// A deterministic point well inside the object, nearest its centre: demonstrations whose
+    /// pick target is a function of the scene, which behaviour cloning can learn (the uniform
+    /// draw spreads a ring's or a letter's targets over its outline, and the per-axis bins'
+    /// modes then land in the empty middle).
+    Central,
+}
+
 /// The env's privileged oracle, as seen by a policy.
 pub trait Oracle {
-    /// The oracle's next action (`None` when it sees nothing to do).
-    fn oracle_action(&mut self) -> Result<Option<Action>, EnvError>;
+    /// The oracle's next action (`None` when it sees nothing to do), picking by `pick`.
+    fn oracle_action(&mut self, pick: PickRule) -> Result<Option<Action>, EnvError>;
 }
 
 /// One episode env (upstream: one live env per process).
@@ -182,11 +196,16 @@ pub trait Policy {
 
 /// The env's own scripted oracle, with upstream's oracle budget (`oracle_max_steps`).
 #[derive(Debug, Default, Clone, Copy)]
-pub struct OraclePolicy;
+pub struct OraclePolicy {
+    pub pick: PickRule,
+}
 
 impl Policy for OraclePolicy {
     fn name(&self) -> &str {
-        "oracle"
+        match self.pick {
+            PickRule::Uniform => "oracle",
+            PickRule::Central => "oracle-central",
+        }
     }
     fn bonus_steps(&self) -> u32 {
         0
@@ -204,7 +223,7 @@ impl Policy for OraclePolicy {
         oracle: &mut dyn Oracle,
     ) -> Result<Option<Action>, EnvError> {
         // Upstream's scripts clip oracle actions into the action space before stepping.
-        Ok(oracle.oracle_action()?.map(|a| a.clipped(meta)))
+        Ok(oracle.oracle_action(self.pick)?.map(|a| a.clipped(meta)))
     }
 }
 
@@ -342,6 +361,9 @@ pub fn run_episode(
 #[serde(rename_all = "lowercase")]
 pub enum PolicyKind {
     Oracle,
+    /// The oracle with [`PickRule::Central`] (what `harness demos` records by default).
+    #[serde(rename = "oracle-central")]
+    OracleCentral,
     Vima,
 }
 
@@ -350,8 +372,11 @@ impl std::str::FromStr for PolicyKind {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "oracle" => Ok(Self::Oracle),
+            "oracle-central" => Ok(Self::OracleCentral),
             "vima" => Ok(Self::Vima),
-            _ => Err(format!("unknown policy {s:?} (oracle, vima)")),
+            _ => Err(format!(
+                "unknown policy {s:?} (oracle, oracle-central, vima)"
+            )),
         }
     }
 }
@@ -377,7 +402,10 @@ pub struct AgentSpec {
 /// Builds a policy; the VIMA model is loaded once per process.
 pub fn make_policy(kind: PolicyKind, spec: &AgentSpec) -> Result<Box<dyn Policy>, EnvError> {
     match kind {
-        PolicyKind::Oracle => Ok(Box::new(OraclePolicy)),
+        PolicyKind::Oracle => Ok(Box::new(OraclePolicy::default())),
+        PolicyKind::OracleCentral => Ok(Box::new(OraclePolicy {
+            pick: PickRule::Central,
+        })),
         PolicyKind::Vima => {
             let model = spec
                 .model
@@ -456,5 +484,9 @@ mod tests {
             .unwrap();
         assert!(err.to_string().contains("needs --model"));
         assert_eq!("oracle".parse::<PolicyKind>().unwrap(), PolicyKind::Oracle);
+        assert_eq!(
+            "oracle-central".parse::<PolicyKind>().unwrap(),
+            PolicyKind::OracleCentral
+        );
     }
 }

@@ -448,7 +448,7 @@ fn action_from_py(d: &Bound<'_, PyAny>) -> PyResult<Action> {
 }
 
 impl Oracle for PyEnv {
-    fn oracle_action(&mut self) -> Result<Option<Action>, EnvError> {
+    fn oracle_action(&mut self, pick: crate::env::PickRule) -> Result<Option<Action>, EnvError> {
         Python::attach(|py| -> Result<Option<Action>, EnvError> {
             let env = self.env.bind(py);
             let obs = match &self.last_obs {
@@ -458,7 +458,15 @@ impl Oracle for PyEnv {
             let a = env
                 .getattr("task")
                 .and_then(|t| t.call_method1("oracle", (env,)))
-                .and_then(|o| o.call_method1("act", (obs,)))
+                .and_then(|o| match pick {
+                    // The benchmark's own call, so upstream VIMA-Bench modules work unchanged.
+                    crate::env::PickRule::Uniform => o.call_method1("act", (obs,)),
+                    crate::env::PickRule::Central => {
+                        let kw = pyo3::types::PyDict::new(py);
+                        kw.set_item("pick", "central")?;
+                        o.call_method("act", (obs,), Some(&kw))
+                    }
+                })
                 .map_err(py_err)?;
             if a.is_none() {
                 return Ok(None);

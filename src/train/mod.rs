@@ -46,6 +46,10 @@ pub struct TrainConfig {
     /// a target spread over them teaches the bbox-to-bin map in far fewer steps.
     #[serde(default)]
     pub label_sigma: f64,
+    /// sha256 of the checkpoint the weights started from (`harness train --init`); none: a
+    /// fresh initialisation from `seed`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_sha256: Option<String>,
 }
 
 /// Soft targets for `tgt` (values in 0..bins): a Gaussian of `sigma` bins around each target,
@@ -238,6 +242,31 @@ impl Trainer {
     pub fn new(config: TrainConfig) -> Result<Self> {
         let w = init_weights(&config.sizes, config.seed)?;
         Self::from_weights(config, w, 0, Vec::new(), None)
+    }
+
+    /// A policy whose weights start from `init` (a checkpoint of the same sizes), with a fresh
+    /// optimiser and schedule: a second training stage. Every tensor of `config.sizes` must be
+    /// in `init` with its shape, and nothing else may be.
+    pub fn from_init(config: TrainConfig, init: &Weights) -> Result<Self> {
+        let fresh = init_weights(&config.sizes, config.seed)?;
+        let mut tensors = BTreeMap::new();
+        for (k, t) in fresh.tensors() {
+            let dims = t.dims().to_vec();
+            let got = init.get(k, &dims)?;
+            tensors.insert(k.clone(), got.to_dtype(t.dtype())?);
+        }
+        if init.tensors().len() != tensors.len() {
+            let extra: Vec<&String> = init
+                .tensors()
+                .keys()
+                .filter(|k| !tensors.contains_key(*k))
+                .take(3)
+                .collect();
+            return Err(ModelError::Config(format!(
+                "the initial checkpoint has tensors these sizes do not (for example {extra:?})"
+            )));
+        }
+        Self::from_weights(config, Weights::new(tensors), 0, Vec::new(), None)
     }
 
     fn from_weights(
@@ -482,6 +511,7 @@ mod tests {
             decay_steps: 100,
             min_lr: 1e-4,
             label_sigma: 0.0,
+            init_sha256: None,
         };
         let mut t = Trainer::new(config).unwrap();
         let at = |t: &mut Trainer, s: u64| {

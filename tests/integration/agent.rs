@@ -116,6 +116,7 @@ struct NoOracle;
 impl vima_harness::env::Oracle for NoOracle {
     fn oracle_action(
         &mut self,
+        _pick: vima_harness::env::PickRule,
     ) -> Result<Option<vima_harness::env::Action>, vima_harness::env::EnvError> {
         Ok(None)
     }

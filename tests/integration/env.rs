@@ -9,8 +9,8 @@ use std::time::Duration;
 use vima_harness::env::pool::{make_jobs, summarize, Pool, PoolConfig};
 use vima_harness::env::python::{EnvModule, PyEnv};
 use vima_harness::env::{
-    run_episode, EpisodeEnv, OraclePolicy, PlaceholderType, PolicyKind, LEVEL1_TASKS, RGB_LEN,
-    SEGM_LEN,
+    run_episode, EpisodeEnv, Oracle, OraclePolicy, PickRule, PlaceholderType, PolicyKind,
+    LEVEL1_TASKS, RGB_LEN, SEGM_LEN,
 };
 
 const EXE: &str = env!("CARGO_BIN_EXE_harness");
@@ -177,6 +177,39 @@ fn oracle_succeeds_on_every_level1_task() {
 }
 
 #[test]
+fn the_central_pick_oracle_succeeds_and_is_a_function_of_the_scene() {
+    let tasks: Vec<String> = LEVEL1_TASKS.iter().map(|s| s.to_string()).collect();
+    let jobs = make_jobs(&tasks, 10, 100, PolicyKind::OracleCentral);
+    let report = pool(2).run(jobs, |_| {}).expect("run");
+    for s in &summarize(&report.records) {
+        assert_eq!(s.errors, 0, "{}: errors", s.task);
+        assert!(
+            s.rate() >= 0.9,
+            "{}: {}/{}",
+            s.task,
+            s.successes,
+            s.episodes
+        );
+    }
+    // The uniform draw moves with the env's random stream; the central point does not: the
+    // same scene gives the same first action whatever the stream did before.
+    let module = EnvModule::default();
+    let mut env = PyEnv::new(&module, "visual_manipulation", 0).expect("make");
+    let mut first = Vec::new();
+    for _ in 0..2 {
+        env.reset(5).expect("reset");
+        let mut pick = Vec::new();
+        for rule in [PickRule::Uniform, PickRule::Uniform, PickRule::Central] {
+            let a = env.oracle_action(rule).expect("oracle").expect("an action");
+            pick.push(a.pose0_position);
+        }
+        first.push(pick);
+    }
+    assert_ne!(first[0][0], first[0][1], "uniform draws differ");
+    assert_eq!(first[0][2], first[1][2], "the central point is the scene's");
+}
+
+#[test]
 fn prompts_assets_and_observations_match_the_spec() {
     let module = EnvModule::default();
     for task in LEVEL1_TASKS {
@@ -272,7 +305,7 @@ fn same_seed_gives_identical_observations() {
             // a fresh env each round: nothing may leak from an earlier episode
             let mut env = PyEnv::new(&module, task, 0).expect("make");
             for seed in [3, 4] {
-                let o = run_episode(&mut env, &mut OraclePolicy, seed).expect("episode");
+                let o = run_episode(&mut env, &mut OraclePolicy::default(), seed).expect("episode");
                 if round == 0 {
                     hashes.insert(seed, o.trace_hash);
                 } else {
@@ -287,7 +320,7 @@ fn same_seed_gives_identical_observations() {
     let report = pool(1).run(jobs, |_| {}).expect("run");
     let mut env = PyEnv::new(&module, "rotate", 0).expect("make");
     for r in &report.records {
-        let here = run_episode(&mut env, &mut OraclePolicy, r.job.seed).unwrap();
+        let here = run_episode(&mut env, &mut OraclePolicy::default(), r.job.seed).unwrap();
         assert_eq!(r.outcome.as_ref().unwrap().trace_hash, here.trace_hash);
     }
 }

@@ -50,6 +50,7 @@ fn config(seed: u64) -> TrainConfig {
         decay_steps: 20,
         min_lr: 3e-4,
         label_sigma: 1.5,
+        init_sha256: None,
     }
 }
 
@@ -71,6 +72,34 @@ fn a_tiny_training_run_lowers_the_loss() {
         before.is_finite() && after < 0.9 * before,
         "{before} -> {after}"
     );
+}
+
+#[test]
+fn a_second_stage_starts_from_the_first_stages_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = samples();
+    let mut tr = Trainer::new(config(3)).unwrap();
+    for _ in 0..5 {
+        tr.train_step(&data).unwrap();
+    }
+    let p = dir.path().join("stage1.safetensors");
+    tr.save_checkpoint(&p).unwrap();
+    let first = tr.eval_loss(&data).unwrap();
+    let ck = vima_harness::model::checkpoint::load(&p).unwrap();
+    // Another seed: the weights must come from the file, not from a fresh initialisation.
+    let stage2 = Trainer::from_init(config(4), &ck.weights).unwrap();
+    assert_eq!(stage2.step, 0);
+    assert_eq!(stage2.eval_loss(&data).unwrap(), first);
+    let fresh = Trainer::new(config(4)).unwrap().eval_loss(&data).unwrap();
+    assert_ne!(fresh, first);
+
+    // A checkpoint of other sizes is refused with the tensor named.
+    let mut other = config(4);
+    other.sizes.embed_dim *= 2;
+    let err = Trainer::from_init(other, &ck.weights)
+        .err()
+        .expect("sizes differ");
+    assert!(err.to_string().contains("shape"), "{err}");
 }
 
 #[test]

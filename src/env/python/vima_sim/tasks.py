@@ -6,9 +6,10 @@ import math
 import os
 
 import numpy as np
+import pybullet as p
 
 from . import assets as A
-from .core import Goal, SampleError, clip_action, yaw_quat
+from .core import PLACE_HEIGHT, Goal, SampleError, clip_action, yaw_quat
 
 with open(os.path.join(os.path.dirname(__file__), "level1.json")) as _f:
     LEVEL1 = json.load(_f)
@@ -27,13 +28,13 @@ class GoalOracle:
     def __init__(self, env):
         self.env = env
 
-    def act(self, obs):
+    def act(self, obs, pick="uniform"):
         env = self.env
         goals = env.task.oracle_goals(env)
         if not goals:
             return None
         g = goals[0]
-        pick = self.pick_point(g.obj)
+        pick = self.pick_point(g.obj) if pick == "uniform" else self.central_point(g.obj)
         if pick is None:
             return None
         pos, yaw = env.pose(g.obj)
@@ -60,6 +61,49 @@ class GoalOracle:
         top = max(h[2] for h in hits)
         hits = [h for h in hits if h[2] > top - 0.004]
         x, y, _ = hits[int(env.rng.integers(len(hits)))]
+        return np.array([x, y])
+
+
+    def central_point(self, bid, step=0.003, cap=3, quantum=0.006):
+        """A deterministic pick point, for demonstrations a policy can imitate: the uniform
+        draw gives a ring or a letter targets all over its outline, whose per-axis mean is the
+        empty middle. Among top-surface points with at least `cap` grid steps of the object
+        around them (else the most), the one nearest the box centre (in `quantum` rings), then
+        the smallest x, then y."""
+        env = self.env
+        cx, cy, hx, hy = env.aabb_xy(bid)
+        gx = np.arange(cx - hx, cx + hx + 1e-9, step)
+        gy = np.arange(cy - hy, cy + hy + 1e-9, step)
+        src = [[x, y, PLACE_HEIGHT] for x in gx for y in gy]
+        dst = [[x, y, -0.01] for x in gx for y in gy]
+        rays = p.rayTestBatch(src, dst, physicsClientId=env.client)
+        z = np.full(len(rays), -1.0)
+        on = np.zeros(len(rays), dtype=bool)
+        for i, r in enumerate(rays):
+            if r[0] == bid:
+                on[i], z[i] = True, r[3][2]
+        if not on.any():
+            return None
+        on &= z > z[on].max() - 0.004
+        on = on.reshape(len(gx), len(gy))
+        inside = (gx[:, None] >= 0.25) & (gx[:, None] <= 0.75) & (gy[None, :] >= -0.5) & (gy[None, :] <= 0.5)
+        depth = np.zeros(on.shape, dtype=int)
+        cur = on.copy()
+        for k in range(1, cap + 1):
+            pad = np.pad(cur, 1, constant_values=False)
+            nxt = cur.copy()
+            for di in (0, 1, 2):
+                for dj in (0, 1, 2):
+                    nxt &= pad[di:di + cur.shape[0], dj:dj + cur.shape[1]]
+            depth[nxt] = k
+            cur = nxt
+        ok = on & inside
+        if not ok.any():
+            return None
+        best = depth[ok].max()
+        cand = [(int(np.hypot(gx[i] - cx, gy[j] - cy) / quantum), gx[i], gy[j])
+                for i, j in zip(*np.nonzero(ok & (depth == best)))]
+        _, x, y = min(cand)
         return np.array([x, y])
 
 
@@ -479,7 +523,7 @@ class SweepOracle:
     def __init__(self, env, task):
         self.env, self.task = env, task
 
-    def act(self, obs):
+    def act(self, obs, pick="uniform"):
         env, t = self.env, self.task
         if not env.goals or len(t.achieved) >= t.target:
             return None
