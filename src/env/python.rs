@@ -55,16 +55,20 @@ fn py_err(e: PyErr) -> EnvError {
     })
 }
 
-/// The venv directory: `$HARNESS_VENV`, else `.venv` in the project root (the nearest
-/// ancestor of the working directory with a Cargo.toml, else the working directory).
+/// The venv directory: `$HARNESS_VENV`, else `.venv` in the project root: the nearest
+/// ancestor of the working directory with a Cargo.toml, else the source tree this binary was
+/// built from when it is still there (a binary run from elsewhere reuses the project's venv
+/// instead of building one per directory), else the working directory.
 pub fn venv_dir() -> PathBuf {
     if let Some(v) = std::env::var_os("HARNESS_VENV") {
         return PathBuf::from(v);
     }
     let cwd = std::env::current_dir().unwrap_or_else(|_| PathBuf::from("."));
+    let built = Path::new(env!("CARGO_MANIFEST_DIR"));
     let root = cwd
         .ancestors()
         .find(|d| d.join("Cargo.toml").is_file())
+        .or_else(|| built.join("Cargo.toml").is_file().then_some(built))
         .unwrap_or(&cwd);
     root.join(".venv")
 }
