@@ -248,24 +248,17 @@ impl Trainer {
     /// optimiser and schedule: a second training stage. Every tensor of `config.sizes` must be
     /// in `init` with its shape, and nothing else may be.
     pub fn from_init(config: TrainConfig, init: &Weights) -> Result<Self> {
-        let fresh = init_weights(&config.sizes, config.seed)?;
         let mut tensors = BTreeMap::new();
-        for (k, t) in fresh.tensors() {
-            let dims = t.dims().to_vec();
-            let got = init.get(k, &dims)?;
-            tensors.insert(k.clone(), got.to_dtype(t.dtype())?);
+        for (k, shape, dtype) in config.sizes.keys() {
+            let t = init.get(&k, &shape)?;
+            let t = t.to_dtype(if dtype == "int64" {
+                DType::I64
+            } else {
+                DType::F32
+            })?;
+            tensors.insert(k, t);
         }
-        if init.tensors().len() != tensors.len() {
-            let extra: Vec<&String> = init
-                .tensors()
-                .keys()
-                .filter(|k| !tensors.contains_key(*k))
-                .take(3)
-                .collect();
-            return Err(ModelError::Config(format!(
-                "the initial checkpoint has tensors these sizes do not (for example {extra:?})"
-            )));
-        }
+        init.check_all_taken(&|_| false)?;
         Self::from_weights(config, Weights::new(tensors), 0, Vec::new(), None)
     }
 
