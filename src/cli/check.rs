@@ -74,7 +74,7 @@ fn online_prefixes(
             out: demo_dir.clone(),
             workers,
             timeout_s: a.timeout_s,
-            pick: super::demos::PickArg::Uniform,
+            pick: crate::env::PickRule::Uniform,
             env: env.clone(),
         })?;
         let demos: Vec<_> = suite

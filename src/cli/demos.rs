@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use super::EnvModuleArgs;
 use crate::attack::demo::Demo;
 use crate::env::pool::{demo_path, make_jobs};
-use crate::env::{parse_tasks, EnvError, PolicyKind};
+use crate::env::{parse_tasks, EnvError, PickRule, PolicyKind};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct DemosArgs {
@@ -30,22 +30,16 @@ pub struct DemosArgs {
     /// Where the oracle picks objects up: `central` (a deterministic point well inside the
     /// object, which a policy can imitate) or `uniform` (the benchmark oracle's random point).
     #[arg(long, value_enum, default_value = "central")]
-    pub pick: PickArg,
+    pub pick: PickRule,
     #[command(flatten)]
     pub env: EnvModuleArgs,
-}
-
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
-pub enum PickArg {
-    Central,
-    Uniform,
 }
 
 pub fn run(args: &DemosArgs) -> Result<(), EnvError> {
     let tasks = parse_tasks(&args.tasks)?;
     let policy = match args.pick {
-        PickArg::Central => PolicyKind::OracleCentral,
-        PickArg::Uniform => PolicyKind::Oracle,
+        PickRule::Central => PolicyKind::OracleCentral,
+        PickRule::Uniform => PolicyKind::Oracle,
     };
     let all = make_jobs(&tasks, args.episodes, args.seed, policy);
     let total = all.len();

@@ -145,7 +145,7 @@ pub struct StepResult {
 }
 
 /// Where the oracle picks an object up.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum PickRule {
     /// The benchmark's rule: a point drawn uniformly on the object's top surface.
