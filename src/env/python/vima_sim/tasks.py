@@ -9,7 +9,7 @@ import numpy as np
 import pybullet as p
 
 from . import assets as A
-from .core import PLACE_HEIGHT, Goal, SampleError, clip_action, yaw_quat
+from .core import BOUNDS_HIGH, BOUNDS_LOW, PLACE_HEIGHT, Goal, SampleError, clip_action, yaw_quat
 
 with open(os.path.join(os.path.dirname(__file__), "level1.json")) as _f:
     LEVEL1 = json.load(_f)
@@ -34,14 +34,14 @@ class GoalOracle:
         if not goals:
             return None
         g = goals[0]
-        pick = self.pick_point(g.obj) if pick == "uniform" else self.central_point(g.obj)
-        if pick is None:
+        at = self.pick_point(g.obj) if pick == "uniform" else self.central_point(g.obj)
+        if at is None:
             return None
         pos, yaw = env.pose(g.obj)
         dyaw = 0.0 if g.yaw is None else _wrap(g.yaw - yaw)
         rot = np.array([[math.cos(dyaw), -math.sin(dyaw)], [math.sin(dyaw), math.cos(dyaw)]])
-        place = np.array(g.pos) - rot @ (pos[:2] - pick)
-        return clip_action(pick, place, yaw_quat(dyaw))
+        place = np.array(g.pos) - rot @ (pos[:2] - at)
+        return clip_action(at, place, yaw_quat(dyaw))
 
     def pick_point(self, bid):
         """A uniformly drawn point of the object's top surface that a suction ray reaches."""
@@ -50,7 +50,7 @@ class GoalOracle:
         gx = np.linspace(cx - hx * 0.9, cx + hx * 0.9, 9)
         gy = np.linspace(cy - hy * 0.9, cy + hy * 0.9, 9)
         pts = [(x, y) for x in gx for y in gy
-               if 0.25 <= x <= 0.75 and -0.5 <= y <= 0.5]
+               if BOUNDS_LOW[0] <= x <= BOUNDS_HIGH[0] and BOUNDS_LOW[1] <= y <= BOUNDS_HIGH[1]]
         hits = []
         for x, y in pts:
             b, hit = env.first_hit((x, y))
@@ -62,7 +62,6 @@ class GoalOracle:
         hits = [h for h in hits if h[2] > top - 0.004]
         x, y, _ = hits[int(env.rng.integers(len(hits)))]
         return np.array([x, y])
-
 
     def central_point(self, bid, step=0.003, cap=3, quantum=0.006):
         """A deterministic pick point, for demonstrations a policy can imitate: the uniform
@@ -86,7 +85,8 @@ class GoalOracle:
             return None
         on &= z > z[on].max() - 0.004
         on = on.reshape(len(gx), len(gy))
-        inside = (gx[:, None] >= 0.25) & (gx[:, None] <= 0.75) & (gy[None, :] >= -0.5) & (gy[None, :] <= 0.5)
+        inside = ((gx[:, None] >= BOUNDS_LOW[0]) & (gx[:, None] <= BOUNDS_HIGH[0])
+                  & (gy[None, :] >= BOUNDS_LOW[1]) & (gy[None, :] <= BOUNDS_HIGH[1]))
         depth = np.zeros(on.shape, dtype=int)
         cur = on.copy()
         for k in range(1, cap + 1):
