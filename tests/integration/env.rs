@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::time::Duration;
 
-use vima_harness::env::pool::{make_jobs, summarize, Pool, PoolConfig};
+use vima_harness::env::pool::{make_jobs, summarize, Pool, PoolConfig, TaskSummary};
 use vima_harness::env::python::{EnvModule, PyEnv};
 use vima_harness::env::{
     run_episode, EpisodeEnv, Oracle, OraclePolicy, PickRule, PlaceholderType, PolicyKind,
@@ -164,10 +164,15 @@ fn oracle_succeeds_on_every_level1_task() {
     for s in &summary {
         eprintln!("{:<28} {}/{}", s.task, s.successes, s.episodes);
     }
-    for s in &summary {
+    assert_every_task_succeeds(&summary, 0.95);
+}
+
+/// No task had errors and each succeeded at least `min` of the time.
+fn assert_every_task_succeeds(summary: &[TaskSummary], min: f64) {
+    for s in summary {
         assert_eq!(s.errors, 0, "{}: errors", s.task);
         assert!(
-            s.rate() >= 0.95,
+            s.rate() >= min,
             "{}: oracle success {}/{}",
             s.task,
             s.successes,
@@ -181,16 +186,7 @@ fn the_central_pick_oracle_succeeds_and_is_a_function_of_the_scene() {
     let tasks: Vec<String> = LEVEL1_TASKS.iter().map(|s| s.to_string()).collect();
     let jobs = make_jobs(&tasks, 10, 100, PolicyKind::OracleCentral);
     let report = pool(2).run(jobs, |_| {}).expect("run");
-    for s in &summarize(&report.records) {
-        assert_eq!(s.errors, 0, "{}: errors", s.task);
-        assert!(
-            s.rate() >= 0.9,
-            "{}: {}/{}",
-            s.task,
-            s.successes,
-            s.episodes
-        );
-    }
+    assert_every_task_succeeds(&summarize(&report.records), 0.9);
     // The uniform draw moves with the env's random stream; the central point does not: the
     // same scene gives the same first action whatever the stream did before.
     let module = EnvModule::default();
