@@ -54,6 +54,11 @@ pub struct TrainArgs {
     pub cosine: bool,
     #[arg(long, default_value_t = 0.0)]
     pub min_lr: f64,
+    /// Cut each batch into N parts whose gradients are computed on N threads and summed: on
+    /// two cores, 2 trains about 1.5x faster than 1 (run with RAYON_NUM_THREADS=1). Summing
+    /// parts rounds differently, so N is part of the run's numbers (a resume must match).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
+    pub batch_parts: u64,
     /// Gaussian soft targets of this many bins for the position dims (0: one-hot, as
     /// upstream).
     #[arg(long, default_value_t = 0.0)]
@@ -129,6 +134,7 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
         min_lr: a.min_lr,
         label_sigma: a.label_sigma,
         init_sha256: init.as_ref().map(|(sha, _)| sha.clone()),
+        batch_parts: a.batch_parts as usize,
     };
     let data = load_demo_files(&a.demos, &tok, !a.all_episodes)?;
     if data.is_empty() {

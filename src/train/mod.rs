@@ -17,6 +17,7 @@ use crate::model::{DiscreteAction, ModelError, Result, VimaPolicy, Weights};
 use crate::prompt::tokenizer::PromptTokenizer;
 use crate::prompt::{Objects, Prompt};
 use adamw::{AdamW, AdamWParams};
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, IndexOp, Tensor, Var};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -50,7 +51,27 @@ pub struct TrainConfig {
     /// fresh initialisation from `seed`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_sha256: Option<String>,
+    /// Each batch is cut into this many parts whose gradients are computed on as many threads
+    /// and summed in part order. The sum rounds differently from one whole-batch backward, so
+    /// the count is part of the run's numbers; timing never is.
+    #[serde(default = "one_part")]
+    pub batch_parts: usize,
 }
+
+fn one_part() -> usize {
+    1
+}
+
+/// Loss terms per step of a demo: one per action dim.
+const DIMS_PER_STEP: usize = {
+    let mut n = 0;
+    let mut i = 0;
+    while i < ACTION_HEADS.len() {
+        n += ACTION_HEADS[i].1;
+        i += 1;
+    }
+    n
+};
 
 /// Soft targets for `tgt` (values in 0..bins): a Gaussian of `sigma` bins around each target,
 /// normalised over the bins; shape `(n, bins)` flattened.
@@ -197,8 +218,8 @@ pub fn batch_loss(
     Ok((total.expect("twelve action dims"), n_terms))
 }
 
-/// Mean loss of `samples` grouped by step count (one forward per group).
-pub fn mean_loss(policy: &VimaPolicy, samples: &[&Sample], label_sigma: f64) -> Result<Tensor> {
+/// Summed loss of `samples` grouped by step count (one forward per group), and its term count.
+fn sum_loss(policy: &VimaPolicy, samples: &[&Sample], label_sigma: f64) -> Result<(Tensor, usize)> {
     let mut groups: BTreeMap<usize, Vec<&Sample>> = BTreeMap::new();
     for s in samples {
         groups.entry(s.actions.len()).or_default().push(s);
@@ -213,7 +234,60 @@ pub fn mean_loss(policy: &VimaPolicy, samples: &[&Sample], label_sigma: f64) -> 
             None => s,
         });
     }
-    Ok((total.ok_or_else(|| ModelError::Input("an empty batch".into()))? / n as f64)?)
+    Ok((
+        total.ok_or_else(|| ModelError::Input("an empty batch".into()))?,
+        n,
+    ))
+}
+
+/// Mean loss of `samples` grouped by step count (one forward per group).
+pub fn mean_loss(policy: &VimaPolicy, samples: &[&Sample], label_sigma: f64) -> Result<Tensor> {
+    let (total, n) = sum_loss(policy, samples, label_sigma)?;
+    Ok((total / n as f64)?)
+}
+
+/// The batch mean loss and its gradients, the batch cut into `parts` contiguous parts whose
+/// losses (each over the whole batch's term count) are backpropagated on their own threads.
+/// Part gradients are added in part order, so the result does not depend on which thread
+/// finishes first.
+pub fn loss_and_grads(
+    policy: &VimaPolicy,
+    batch: &[&Sample],
+    label_sigma: f64,
+    parts: usize,
+) -> Result<(f32, GradStore)> {
+    if batch.is_empty() {
+        return Err(ModelError::Input("an empty batch".into()));
+    }
+    let parts = parts.clamp(1, batch.len());
+    let n: usize = batch.iter().map(|s| s.actions.len()).sum::<usize>() * DIMS_PER_STEP;
+    let one = |part: &[&Sample]| -> Result<(f32, GradStore)> {
+        let (total, _) = sum_loss(policy, part, label_sigma)?;
+        let loss = (total / n as f64)?;
+        Ok((loss.to_scalar::<f32>()?, loss.backward()?))
+    };
+    if parts == 1 {
+        return one(batch);
+    }
+    let chunk = batch.len().div_ceil(parts);
+    let results: Vec<Result<(f32, GradStore)>> = std::thread::scope(|sc| {
+        let handles: Vec<_> = batch
+            .chunks(chunk)
+            .map(|part| sc.spawn(move || one(part)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a gradient thread panicked"))
+            .collect()
+    });
+    let mut it = results.into_iter();
+    let (mut loss, mut grads) = it.next().expect("at least one part")?;
+    for r in it {
+        let (l, g) = r?;
+        loss += l;
+        grads.extend(g)?;
+    }
+    Ok((loss, grads))
 }
 
 /// Training state metadata (the tensors hold weights and moments).
@@ -354,11 +428,14 @@ impl Trainer {
         let lengths: Vec<usize> = data.iter().map(|s| s.actions.len()).collect();
         let idx = self.batch_indices(&lengths, self.step);
         let batch: Vec<&Sample> = idx.iter().map(|&i| &data[i]).collect();
-        let loss = mean_loss(&self.policy, &batch, self.config.label_sigma)?;
-        let grads = loss.backward()?;
+        let (l, grads) = loss_and_grads(
+            &self.policy,
+            &batch,
+            self.config.label_sigma,
+            self.config.batch_parts,
+        )?;
         let lr = self.lr();
         self.opt.step(&grads, lr)?;
-        let l = loss.to_scalar::<f32>()?;
         self.step += 1;
         self.losses.push(l);
         Ok(l)
@@ -505,6 +582,7 @@ mod tests {
             min_lr: 1e-4,
             label_sigma: 0.0,
             init_sha256: None,
+            batch_parts: 1,
         };
         let mut t = Trainer::new(config).unwrap();
         let at = |t: &mut Trainer, s: u64| {

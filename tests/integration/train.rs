@@ -8,7 +8,7 @@ use vima_harness::attack::demo::Demo;
 use vima_harness::model::checkpoint::{load_policy, CfgOverrides};
 use vima_harness::model::random::PolicySizes;
 use vima_harness::train::adamw::AdamWParams;
-use vima_harness::train::{Sample, TrainConfig, Trainer};
+use vima_harness::train::{loss_and_grads, Sample, TrainConfig, Trainer};
 
 /// Four demos: the golden one, a one-step cut of it, and two with other target actions.
 fn demos() -> Vec<Demo> {
@@ -51,6 +51,7 @@ fn config(seed: u64) -> TrainConfig {
         min_lr: 3e-4,
         label_sigma: 1.5,
         init_sha256: None,
+        batch_parts: 1,
     }
 }
 
@@ -100,6 +101,61 @@ fn a_second_stage_starts_from_the_first_stages_weights() {
         .err()
         .expect("sizes differ");
     assert!(err.to_string().contains("shape"), "{err}");
+}
+
+#[test]
+fn a_batch_cut_into_parts_gives_the_same_gradient_and_stays_deterministic() {
+    let data = samples();
+    let tr = Trainer::new(config(5)).unwrap();
+    let batch: Vec<&Sample> = data.iter().collect();
+    let grads = |n: usize| loss_and_grads(&tr.policy, &batch, 1.5, n).unwrap();
+    let (l1, g1) = grads(1);
+    let w = tr.weights();
+    let vars: Vec<_> = w
+        .tensors()
+        .iter()
+        .filter(|(_, t)| g1.get(t).is_some())
+        .collect();
+    assert!(
+        vars.len() > 20,
+        "only {} tensors have gradients",
+        vars.len()
+    );
+    let max = |t: &candle_core::Tensor| {
+        t.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    for n in [2, 3] {
+        let (l, g) = grads(n);
+        assert!((l - l1).abs() < 1e-5, "{n} parts: loss {l} vs {l1}");
+        for (k, t) in &vars {
+            let (a, b) = (g1.get(t).unwrap(), g.get(t).unwrap());
+            let diff = max(&(a - b).unwrap());
+            assert!(
+                diff <= 1e-5 * max(a) + 1e-7,
+                "{n} parts, {k}: {diff} vs {}",
+                max(a)
+            );
+        }
+    }
+    // Threads finish in any order; the sum does not depend on it.
+    let ((la, ga), (lb, gb)) = (grads(2), grads(2));
+    assert_eq!(la, lb);
+    for (k, t) in &vars {
+        let v = |g: &candle_core::backprop::GradStore| {
+            g.get(t)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        assert_eq!(v(&ga), v(&gb), "{k}");
+    }
 }
 
 #[test]
