@@ -173,22 +173,32 @@ def write_png(path, img):
                 + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
 
 
-_TEX_DIR = None
 _TEX_FILES = {}
+
+
+def _tex_dir():
+    # One directory shared by every process and run, files named by content: a per-process
+    # temporary directory was never removed (workers are killed, not finalised) and filled /tmp.
+    d = os.path.join(tempfile.gettempdir(), "vima_sim_textures-%d" % os.getuid())
+    os.makedirs(d, exist_ok=True)
+    return d
 
 
 def texture_file(name):
     """Path of the PNG for an image texture (written on first use), or None for plain."""
-    global _TEX_DIR
     if name in _TEX_FILES:
         return _TEX_FILES[name]
     img = texture_image(name)
     path = None
     if img is not None:
-        if _TEX_DIR is None:
-            _TEX_DIR = tempfile.mkdtemp(prefix="vima_sim_tex_")
-        path = os.path.join(_TEX_DIR, name.replace(" ", "_") + ".png")
-        write_png(path, img)
+        digest = zlib.crc32(img.tobytes()) & 0xFFFFFFFF
+        stem = "%s-%08x-%dx%d" % (name.replace(" ", "_"), digest, img.shape[0], img.shape[1])
+        path = os.path.join(_tex_dir(), stem + ".png")
+        if not os.path.exists(path):
+            # Write aside and rename: another worker may be writing the same file.
+            tmp = "%s.%d.tmp" % (path, os.getpid())
+            write_png(tmp, img)
+            os.replace(tmp, path)
     _TEX_FILES[name] = path
     return path
 
