@@ -55,8 +55,8 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 0.0)]
     pub min_lr: f64,
     /// Cut each batch into N parts whose gradients are computed on N threads and summed: on
-    /// two cores, 2 trains about 1.5x faster than 1 (run with RAYON_NUM_THREADS=1). Summing
-    /// parts rounds differently, so N is part of the run's numbers (a resume must match).
+    /// two cores, 2 made 1.65x the steps/s of 1 (with RAYON_NUM_THREADS=1). Summing parts
+    /// rounds differently, so N is part of the run's numbers (a resume must match).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
     pub batch_parts: u64,
     /// Gaussian soft targets of this many bins for the position dims (0: one-hot, as
