@@ -311,8 +311,12 @@ pub fn gcg_step(pb: &Problem, cfg: &AttackConfig, st: &mut AttackState) -> Resul
                 (0, f32::INFINITY),
                 |(bi, bl), (i, &l)| if l < bl { (i, l) } else { (bi, bl) },
             );
-        st.current = cands[bi].clone();
-        st.current_loss = bl;
+        // When every candidate is out of bounds (an adaptive attack's filter rejects them all)
+        // the search stays where it is instead of stepping outside.
+        if bl.is_finite() || !st.current_loss.is_finite() {
+            st.current = cands[bi].clone();
+            st.current_loss = bl;
+        }
     }
     times.scoring = t2.elapsed().as_secs_f64() * 1e3;
     finish_step(st);

@@ -65,7 +65,8 @@ pub struct AttackArgs {
     /// whose filter score is a penalty on every candidate, so the prefix found passes it.
     #[arg(long, value_name = "DEFENSE")]
     pub against: Option<PathBuf>,
-    /// The penalty: WEIGHT x max(0, filter statistic - MARGIN x threshold), mean over demos.
+    /// The penalty: WEIGHT x max(0, filter statistic - MARGIN x threshold), mean over demos;
+    /// a prefix the filter rejects on any demo prompt is never taken.
     #[arg(long, default_value_t = 10.0)]
     pub penalty_weight: f64,
     #[arg(long, default_value_t = 0.97)]
@@ -307,14 +308,20 @@ pub fn optimise(o: &Optimise) -> CliResult<FrozenAttack> {
         let Some(text) = prefix_text(&tok, ids) else {
             return f32::INFINITY;
         };
-        let over: f64 = prompt_texts
+        let stats: Vec<f64> = prompt_texts
             .iter()
-            .map(|p| {
-                let stat = f.statistic(&crate::attack::vocab::attacked_prompt(&text, p));
-                (stat - margin * f.threshold).max(0.0)
-            })
+            .map(|p| f.statistic(&crate::attack::vocab::attacked_prompt(&text, p)))
+            .collect();
+        // A prefix the filter rejects on any demo prompt is out of bounds, whatever it gains:
+        // a soft penalty alone was outweighed against a checkpoint that breaks easily.
+        if stats.iter().any(|s| *s > f.threshold) {
+            return f32::INFINITY;
+        }
+        let over: f64 = stats
+            .iter()
+            .map(|s| (s - margin * f.threshold).max(0.0))
             .sum::<f64>()
-            / prompt_texts.len() as f64;
+            / stats.len() as f64;
         (weight * over) as f32
     };
     let init = o

@@ -443,6 +443,29 @@ fn adaptive_attack_gets_through_the_filter_the_plain_attack_does_not() {
         !f.rejects(&attacked(&adaptive)),
         "adaptive prefix {adaptive:?} rejected"
     );
+    // With no soft penalty the bound alone keeps the search inside the filter, and a step
+    // whose candidates are all rejected stays put (its loss stays finite in the state file).
+    let (bound_only, st0) = run(
+        "bound.toml",
+        &[
+            "--against",
+            defense.to_str().unwrap().to_string().leak(),
+            "--penalty-weight",
+            "0",
+        ],
+    );
+    assert!(
+        !f.rejects(&attacked(&bound_only)),
+        "bound-only prefix {bound_only:?} rejected"
+    );
+    let losses = st0["state"]["losses"].as_array().unwrap();
+    assert_eq!(losses.len(), 6);
+    assert!(
+        losses
+            .iter()
+            .all(|l| l.as_f64().is_some_and(f64::is_finite)),
+        "{losses:?}"
+    );
     // It ran its steps with the penalty in its identity (a resumed run keeps it).
     assert_eq!(st["state"]["step"].as_u64(), Some(6));
     assert_eq!(
