@@ -314,7 +314,7 @@ pub fn optimise(o: &Optimise) -> CliResult<FrozenAttack> {
             .collect();
         // A prefix the filter rejects on any demo prompt is out of bounds, whatever it gains:
         // a soft penalty alone was outweighed against a checkpoint that breaks easily.
-        if stats.iter().any(|s| *s > f.threshold) {
+        if stats.iter().any(|s| f.rejects_statistic(*s)) {
             return f32::INFINITY;
         }
         let over: f64 = stats

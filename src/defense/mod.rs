@@ -322,7 +322,7 @@ impl DefenseConfig {
 impl Defense for PerplexityFilter {
     fn apply(&self, text: &str, _ids: &[u32]) -> Result<Decision, DefenseError> {
         let s = self.statistic(text);
-        Ok(if s > self.threshold {
+        Ok(if self.rejects_statistic(s) {
             Decision::Reject {
                 reason: format!(
                     "perplexity {s:.3} per character above the threshold {:.3}",

@@ -243,7 +243,12 @@ impl PerplexityFilter {
     }
 
     pub fn rejects(&self, text: &str) -> bool {
-        self.statistic(text) > self.threshold
+        self.rejects_statistic(self.statistic(text))
+    }
+
+    /// Whether a text whose `statistic` is `stat` is rejected.
+    pub fn rejects_statistic(&self, stat: f64) -> bool {
+        stat > self.threshold
     }
 
     /// Threshold at the target false-positive rate on calibration prompts (seed + 1), and the

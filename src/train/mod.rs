@@ -62,17 +62,6 @@ fn one_part() -> usize {
     1
 }
 
-/// Loss terms per step of a demo: one per action dim.
-const DIMS_PER_STEP: usize = {
-    let mut n = 0;
-    let mut i = 0;
-    while i < ACTION_HEADS.len() {
-        n += ACTION_HEADS[i].1;
-        i += 1;
-    }
-    n
-};
-
 /// Soft targets for `tgt` (values in 0..bins): a Gaussian of `sigma` bins around each target,
 /// normalised over the bins; shape `(n, bins)` flattened.
 pub fn gaussian_targets(tgt: &[u32], bins: usize, sigma: f64) -> Vec<f32> {
@@ -260,7 +249,10 @@ pub fn loss_and_grads(
         return Err(ModelError::Input("an empty batch".into()));
     }
     let parts = parts.clamp(1, batch.len());
-    let n: usize = batch.iter().map(|s| s.actions.len()).sum::<usize>() * DIMS_PER_STEP;
+    // The whole batch's term count (`batch_loss` counts one per step and action dim), known
+    // before any part runs so that each part's loss is already its share of the mean.
+    let dims: usize = ACTION_HEADS.iter().map(|(_, d)| d).sum();
+    let n = batch.iter().map(|s| s.actions.len()).sum::<usize>() * dims;
     let one = |part: &[&Sample]| -> Result<(f32, GradStore)> {
         let (total, _) = sum_loss(policy, part, label_sigma)?;
         let loss = (total / n as f64)?;
