@@ -53,7 +53,8 @@ pub struct TrainConfig {
     pub init_sha256: Option<String>,
     /// Each batch is cut into this many parts whose gradients are computed on as many threads
     /// and summed in part order. The sum rounds differently from one whole-batch backward, so
-    /// the count is part of the run's numbers; timing never is.
+    /// the count is part of the run's numbers; timing never is. The optimiser's update also
+    /// runs on this many threads (its result does not depend on the count).
     #[serde(default = "one_part")]
     pub batch_parts: usize,
 }
@@ -427,7 +428,7 @@ impl Trainer {
             self.config.batch_parts,
         )?;
         let lr = self.lr();
-        self.opt.step(&grads, lr)?;
+        self.opt.step(&grads, lr, self.config.batch_parts)?;
         self.step += 1;
         self.losses.push(l);
         Ok(l)
