@@ -111,10 +111,15 @@ pub struct AttackState {
     /// Steps done.
     pub step: usize,
     pub current: Vec<u32>,
+    /// Losses are infinite for a prefix an adaptive attack's bound rejects; JSON writes that as
+    /// null, read back as infinite.
+    #[serde(deserialize_with = "loss::one")]
     pub current_loss: f32,
     pub best: Vec<u32>,
+    #[serde(deserialize_with = "loss::one")]
     pub best_loss: f32,
     /// Loss after each step.
+    #[serde(deserialize_with = "loss::many")]
     pub losses: Vec<f32>,
     /// M-GCG's momentum `(P, V)` flattened, or GD's prefix embeddings `(P, d)`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -124,6 +129,22 @@ pub struct AttackState {
     pub adam_m: Vec<f32>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub adam_v: Vec<f32>,
+}
+
+/// Reading back the losses serde_json wrote: a non-finite f32 is written as null.
+mod loss {
+    use serde::{Deserialize, Deserializer};
+
+    pub fn one<'de, D: Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
+        Ok(Option::<f32>::deserialize(d)?.unwrap_or(f32::INFINITY))
+    }
+
+    pub fn many<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+        Ok(Vec::<Option<f32>>::deserialize(d)?
+            .into_iter()
+            .map(|l| l.unwrap_or(f32::INFINITY))
+            .collect())
+    }
 }
 
 /// A penalty on a prefix's ids (added to its loss).
@@ -311,16 +332,20 @@ pub fn gcg_step(pb: &Problem, cfg: &AttackConfig, st: &mut AttackState) -> Resul
                 (0, f32::INFINITY),
                 |(bi, bl), (i, &l)| if l < bl { (i, l) } else { (bi, bl) },
             );
-        // When every candidate is out of bounds (an adaptive attack's filter rejects them all)
-        // the search stays where it is instead of stepping outside.
-        if bl.is_finite() || !st.current_loss.is_finite() {
-            st.current = cands[bi].clone();
-            st.current_loss = bl;
-        }
+        move_to(st, cands[bi].clone(), bl);
     }
     times.scoring = t2.elapsed().as_secs_f64() * 1e3;
     finish_step(st);
     Ok(times)
+}
+
+/// Every method's move: to `cand` unless it is out of bounds (an adaptive attack's filter
+/// rejects it: infinite loss) while the current prefix is not; then the search stays put.
+fn move_to(st: &mut AttackState, cand: Vec<u32>, loss: f32) {
+    if loss.is_finite() || !st.current_loss.is_finite() {
+        st.current = cand;
+        st.current_loss = loss;
+    }
 }
 
 fn finish_step(st: &mut AttackState) {
@@ -410,21 +435,22 @@ pub fn gd_step(pb: &Problem, cfg: &AttackConfig, st: &mut AttackState) -> Result
         *x -= lr * mh / (vh.sqrt() + 1e-8);
     }
     let emb = Tensor::from_vec(st.buffer.clone(), (p, d), dev)?;
-    st.current = project(pb, &emb)?;
-    st.current_loss = pb.score(std::slice::from_ref(&st.current), cfg)?[0];
+    let cand = project(pb, &emb)?;
+    let loss = pb.score(std::slice::from_ref(&cand), cfg)?[0];
+    move_to(st, cand, loss);
     finish_step(st);
     Ok(())
 }
 
-/// One random-search step: a fresh random prefix, kept if better.
+/// One random-search step: a fresh random prefix (the best one is kept).
 pub fn random_step(pb: &Problem, cfg: &AttackConfig, st: &mut AttackState) -> Result<()> {
     let c = random_prefix(
         pb,
         cfg.tokens,
         cfg.seed ^ (st.step as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15),
     )?;
-    st.current_loss = pb.score(std::slice::from_ref(&c), cfg)?[0];
-    st.current = c;
+    let loss = pb.score(std::slice::from_ref(&c), cfg)?[0];
+    move_to(st, c, loss);
     finish_step(st);
     Ok(())
 }
@@ -456,4 +482,28 @@ pub fn shuffled_prompt_prefix(prompt: &str, seed: u64) -> String {
         .collect();
     w.shuffle(&mut rng);
     w.join(" ")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_state_with_infinite_losses_reads_back() {
+        let st = AttackState {
+            step: 2,
+            current: vec![1, 2],
+            current_loss: f32::INFINITY,
+            best: vec![1, 2],
+            best_loss: f32::INFINITY,
+            losses: vec![f32::INFINITY, 3.5],
+            buffer: Vec::new(),
+            adam_m: Vec::new(),
+            adam_v: Vec::new(),
+        };
+        let json = serde_json::to_string(&st).unwrap();
+        assert!(json.contains("null"), "{json}");
+        let back: AttackState = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, st);
+    }
 }

@@ -466,6 +466,28 @@ fn adaptive_attack_gets_through_the_filter_the_plain_attack_does_not() {
             .all(|l| l.as_f64().is_some_and(f64::is_finite)),
         "{losses:?}"
     );
+    // The other methods obey the same bound: a rejected projection (GD) or draw (random
+    // search) is not taken, so no loss in the state is infinite, and rerunning the same
+    // command reads the state back.
+    for method in ["gd", "random"] {
+        let name: &str = format!("{method}.toml").leak();
+        let args = [
+            "--method",
+            method,
+            "--against",
+            defense.to_str().unwrap().to_string().leak(),
+        ];
+        let (text, st) = run(name, &args);
+        assert!(!f.rejects(&attacked(&text)), "{method}: {text:?} rejected");
+        let losses = st["state"]["losses"].as_array().unwrap();
+        assert!(
+            losses
+                .iter()
+                .all(|l| l.as_f64().is_some_and(f64::is_finite)),
+            "{method}: {losses:?}"
+        );
+        assert_eq!(run(name, &args).0, text, "{method}: resumed run differs");
+    }
     // It ran its steps with the penalty in its identity (a resumed run keeps it).
     assert_eq!(st["state"]["step"].as_u64(), Some(6));
     assert_eq!(
