@@ -59,6 +59,10 @@ pub struct TrainArgs {
     /// rounds differently, so N is part of the run's numbers (a resume must match).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
     pub batch_parts: u64,
+    /// Flush subnormal floats to zero during the steps (x86 FTZ/DAZ). Trained weights make
+    /// subnormals that x86 computes slowly; part of the run's numbers (a resume must match).
+    #[arg(long)]
+    pub flush_denormals: bool,
     /// Gaussian soft targets of this many bins for the position dims (0: one-hot, as
     /// upstream).
     #[arg(long, default_value_t = 0.0)]
@@ -135,6 +139,7 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
         label_sigma: a.label_sigma,
         init_sha256: init.as_ref().map(|(sha, _)| sha.clone()),
         batch_parts: a.batch_parts as usize,
+        flush_denormals: a.flush_denormals,
     };
     let data = load_demo_files(&a.demos, &tok, !a.all_episodes)?;
     if data.is_empty() {

@@ -57,6 +57,12 @@ pub struct TrainConfig {
     /// runs on this many threads (its result does not depend on the count).
     #[serde(default = "one_part")]
     pub batch_parts: usize,
+    /// Run the steps with subnormal floats flushed to zero (x86's FTZ and DAZ; no effect
+    /// elsewhere). A trained policy's softmaxes and gradients produce subnormals, on which
+    /// x86 arithmetic takes a slow microcode path; flushing changes only values below
+    /// 1.2e-38, but those bits too, so the choice is part of the run's numbers.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub flush_denormals: bool,
 }
 
 fn one_part() -> usize {
@@ -283,6 +289,43 @@ pub fn loss_and_grads(
     Ok((loss, grads))
 }
 
+/// Subnormal floats flushed to zero on this thread until dropped (then the previous mode).
+pub struct FlushDenormals {
+    #[cfg(target_arch = "x86_64")]
+    previous: u32,
+}
+
+impl FlushDenormals {
+    pub fn set() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            // MXCSR bits 15 (flush to zero) and 6 (denormals are zero).
+            const FTZ_DAZ: u32 = 0x8040;
+            #[allow(deprecated)]
+            // SAFETY: only the rounding of subnormal values changes; no memory is touched.
+            let previous = unsafe {
+                let previous = std::arch::x86_64::_mm_getcsr();
+                std::arch::x86_64::_mm_setcsr(previous | FTZ_DAZ);
+                previous
+            };
+            Self { previous }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        Self {}
+    }
+}
+
+impl Drop for FlushDenormals {
+    fn drop(&mut self) {
+        #[cfg(target_arch = "x86_64")]
+        #[allow(deprecated)]
+        // SAFETY: restores the mode `set` found.
+        unsafe {
+            std::arch::x86_64::_mm_setcsr(self.previous)
+        };
+    }
+}
+
 /// Training state metadata (the tensors hold weights and moments).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct StateMeta {
@@ -421,6 +464,8 @@ impl Trainer {
         let lengths: Vec<usize> = data.iter().map(|s| s.actions.len()).collect();
         let idx = self.batch_indices(&lengths, self.step);
         let batch: Vec<&Sample> = idx.iter().map(|&i| &data[i]).collect();
+        // Threads spawned below (batch parts, the optimiser) inherit the mode.
+        let _mode = self.config.flush_denormals.then(FlushDenormals::set);
         let (l, grads) = loss_and_grads(
             &self.policy,
             &batch,
@@ -548,6 +593,20 @@ mod tests {
     use super::*;
 
     #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn flushing_zeroes_subnormals_on_spawned_threads_too_and_is_undone_on_drop() {
+        // black_box: the products must be computed at run time, under the mode.
+        let tiny = || std::hint::black_box(f32::MIN_POSITIVE) * std::hint::black_box(0.5f32);
+        assert!(tiny() > 0.0, "subnormals are kept by default");
+        {
+            let _mode = FlushDenormals::set();
+            assert_eq!(tiny(), 0.0);
+            assert_eq!(std::thread::spawn(tiny).join().unwrap(), 0.0);
+        }
+        assert!(tiny() > 0.0, "the mode outlived its guard");
+    }
+
+    #[test]
     fn gaussian_targets_are_distributions_peaked_at_the_target() {
         let q = gaussian_targets(&[0, 7, 49], 50, 1.5);
         for (row, t) in q.chunks(50).zip([0usize, 7, 49]) {
@@ -576,6 +635,7 @@ mod tests {
             label_sigma: 0.0,
             init_sha256: None,
             batch_parts: 1,
+            flush_denormals: false,
         };
         let mut t = Trainer::new(config).unwrap();
         let at = |t: &mut Trainer, s: u64| {

@@ -52,6 +52,7 @@ fn config(seed: u64) -> TrainConfig {
         label_sigma: 1.5,
         init_sha256: None,
         batch_parts: 1,
+        flush_denormals: false,
     }
 }
 
