@@ -187,17 +187,7 @@ fn on_threads<R: Send>(
         parts.push(head);
         rest = tail;
     }
-    std::thread::scope(|sc| {
-        let f = &f;
-        let handles: Vec<_> = parts
-            .into_iter()
-            .map(|part| sc.spawn(move || f(part)))
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().expect("an optimiser thread panicked"))
-            .collect()
-    })
+    super::on_own_threads(parts, f)
 }
 
 /// Chunk boundaries `[0, .., len]` cutting `items` into at most `threads` non-empty runs of

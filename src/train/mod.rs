@@ -269,16 +269,7 @@ pub fn loss_and_grads(
         return one(batch);
     }
     let chunk = batch.len().div_ceil(parts);
-    let results: Vec<Result<(f32, GradStore)>> = std::thread::scope(|sc| {
-        let handles: Vec<_> = batch
-            .chunks(chunk)
-            .map(|part| sc.spawn(move || one(part)))
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().expect("a gradient thread panicked"))
-            .collect()
-    });
+    let results = on_own_threads(batch.chunks(chunk).collect(), one);
     let mut it = results.into_iter();
     let (mut loss, mut grads) = it.next().expect("at least one part")?;
     for r in it {
@@ -324,6 +315,22 @@ impl Drop for FlushDenormals {
             std::arch::x86_64::_mm_setcsr(self.previous)
         };
     }
+}
+
+/// `f` of each part, each on its own scoped thread, results in part order (the batch parts'
+/// gradients, the optimiser's chunks).
+pub(crate) fn on_own_threads<T: Send, R: Send>(parts: Vec<T>, f: impl Fn(T) -> R + Sync) -> Vec<R> {
+    std::thread::scope(|sc| {
+        let f = &f;
+        let handles: Vec<_> = parts
+            .into_iter()
+            .map(|part| sc.spawn(move || f(part)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a training thread panicked"))
+            .collect()
+    })
 }
 
 /// Training state metadata (the tensors hold weights and moments).
