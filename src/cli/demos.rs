@@ -62,15 +62,22 @@ pub fn run(args: &DemosArgs) -> Result<(), EnvError> {
     }
     let cfg = super::rollout::pool_config(args.workers, args.timeout_s, &args.env)?;
     let report = super::rollout::run_with_progress(cfg, jobs)?;
-    let ok = report
+    let errors = report.records.iter().filter(|r| r.error.is_some()).count();
+    // An episode in which the oracle never acted leaves no file (nothing to imitate).
+    let recorded: Vec<_> = report
         .records
+        .iter()
+        .filter(|r| r.error.is_none() && demo_path(&args.out, &r.job.task, r.job.seed).exists())
+        .collect();
+    let ok = recorded
         .iter()
         .filter(|r| r.outcome.as_ref().is_some_and(|o| o.success))
         .count();
-    let errors = report.records.iter().filter(|r| r.error.is_some()).count();
+    let empty = report.records.len() - errors - recorded.len();
     println!(
-        "recorded {} episodes ({ok} successful, {errors} failed to run) in {}",
-        report.records.len() - errors,
+        "recorded {} episodes ({ok} successful) in {}; {errors} failed to run, {empty} had no \
+         action to record",
+        recorded.len(),
         args.out.display()
     );
     if let Some(r) = report.records.iter().find(|r| r.error.is_some()) {

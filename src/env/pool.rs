@@ -136,12 +136,13 @@ pub fn serve(
             };
             let mut rec = super::vima_agent::DemoRecorder::new(&mut policy, &job.task);
             let o = run_episode(env.as_mut().expect("env made above"), &mut rec, job.seed)?;
-            let demo = rec.demo(o.reset_seed, o.success).ok_or_else(|| {
-                EnvError::Policy("the episode took no action: nothing to record".into())
-            })?;
-            std::fs::create_dir_all(dir)?;
-            demo.save(&demo_path(dir, &job.task, job.seed))
-                .map_err(|e| EnvError::Policy(e.to_string()))?;
+            // An episode in which nothing acted (the oracle saw nothing to do) has nothing to
+            // imitate: it is an outcome without a file, not an error that fails the batch.
+            if let Some(demo) = rec.demo(o.reset_seed, o.success) {
+                std::fs::create_dir_all(dir)?;
+                demo.save(&demo_path(dir, &job.task, job.seed))
+                    .map_err(|e| EnvError::Policy(e.to_string()))?;
+            }
             Ok(o)
         })();
         let reply = match result {

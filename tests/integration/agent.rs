@@ -229,3 +229,39 @@ fn oracle_episodes_record_demos_that_attacks_optimise_against() {
     assert_eq!(f.demos[0].task, "visual_manipulation");
     assert_eq!(f.token_ids.unwrap().len(), 5);
 }
+
+#[test]
+fn demos_skip_an_episode_in_which_the_oracle_never_acts() {
+    // rearrange seed 349 of the built-in simulator: the oracle sees nothing to do, so the
+    // episode has no step to imitate. It leaves no file and does not fail the command.
+    let dir = tempfile::tempdir().unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_harness"))
+        .args([
+            "demos",
+            "--tasks",
+            "rearrange",
+            "--episodes",
+            "2",
+            "--seed",
+            "348",
+        ])
+        .arg("-o")
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        stdout.contains("recorded 1 episodes") && stdout.contains("1 had no action to record"),
+        "{stdout}"
+    );
+    let files: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(files, ["rearrange-348.demo.safetensors"]);
+}
