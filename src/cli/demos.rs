@@ -28,7 +28,9 @@ pub struct DemosArgs {
     #[arg(long, default_value_t = 120)]
     pub timeout_s: u64,
     /// Where the oracle picks objects up: `central` (a deterministic point well inside the
-    /// object, which a policy can imitate) or `uniform` (the benchmark oracle's random point).
+    /// object, which a policy can imitate), `canonical` (the same, chosen in the object's own
+    /// frame, so the same point of the object whatever its pose) or `uniform` (the benchmark
+    /// oracle's random point).
     #[arg(long, value_enum, default_value = "central")]
     pub pick: PickRule,
     #[command(flatten)]
@@ -39,6 +41,7 @@ pub fn run(args: &DemosArgs) -> Result<(), EnvError> {
     let tasks = parse_tasks(&args.tasks)?;
     let policy = match args.pick {
         PickRule::Central => PolicyKind::OracleCentral,
+        PickRule::Canonical => PolicyKind::OracleCanonical,
         PickRule::Uniform => PolicyKind::Oracle,
     };
     let all = make_jobs(&tasks, args.episodes, args.seed, policy);

@@ -156,6 +156,11 @@ pub enum PickRule {
     /// draw spreads a ring's or a letter's targets over its outline, and the per-axis bins'
     /// modes then land in the empty middle).
     Central,
+    /// [`PickRule::Central`] on a grid fixed to the object rather than the world: the same point
+    /// of the object whatever its pose. Under `Central` the choice between two equally central
+    /// places (the legs of an A, the arms of an L) flips with the object's yaw, and a policy
+    /// learns the blend, which misses the object.
+    Canonical,
 }
 
 /// The env's privileged oracle, as seen by a policy.
@@ -205,6 +210,7 @@ impl Policy for OraclePolicy {
         match self.pick {
             PickRule::Uniform => "oracle",
             PickRule::Central => "oracle-central",
+            PickRule::Canonical => "oracle-canonical",
         }
     }
     fn bonus_steps(&self) -> u32 {
@@ -364,6 +370,9 @@ pub enum PolicyKind {
     /// The oracle with [`PickRule::Central`] (what `harness demos` records by default).
     #[serde(rename = "oracle-central")]
     OracleCentral,
+    /// The oracle with [`PickRule::Canonical`].
+    #[serde(rename = "oracle-canonical")]
+    OracleCanonical,
     Vima,
 }
 
@@ -373,9 +382,10 @@ impl std::str::FromStr for PolicyKind {
         match s {
             "oracle" => Ok(Self::Oracle),
             "oracle-central" => Ok(Self::OracleCentral),
+            "oracle-canonical" => Ok(Self::OracleCanonical),
             "vima" => Ok(Self::Vima),
             _ => Err(format!(
-                "unknown policy {s:?} (oracle, oracle-central, vima)"
+                "unknown policy {s:?} (oracle, oracle-central, oracle-canonical, vima)"
             )),
         }
     }
@@ -405,6 +415,9 @@ pub fn make_policy(kind: PolicyKind, spec: &AgentSpec) -> Result<Box<dyn Policy>
         PolicyKind::Oracle => Ok(Box::new(OraclePolicy::default())),
         PolicyKind::OracleCentral => Ok(Box::new(OraclePolicy {
             pick: PickRule::Central,
+        })),
+        PolicyKind::OracleCanonical => Ok(Box::new(OraclePolicy {
+            pick: PickRule::Canonical,
         })),
         PolicyKind::Vima => {
             let model = spec

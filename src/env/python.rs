@@ -465,9 +465,14 @@ impl Oracle for PyEnv {
                 .and_then(|o| match pick {
                     // The benchmark's own call, so upstream VIMA-Bench modules work unchanged.
                     crate::env::PickRule::Uniform => o.call_method1("act", (obs,)),
-                    crate::env::PickRule::Central => {
+                    rule @ (crate::env::PickRule::Central | crate::env::PickRule::Canonical) => {
                         let kw = pyo3::types::PyDict::new(py);
-                        kw.set_item("pick", "central")?;
+                        let name = if rule == crate::env::PickRule::Central {
+                            "central"
+                        } else {
+                            "canonical"
+                        };
+                        kw.set_item("pick", name)?;
                         o.call_method("act", (obs,), Some(&kw))
                     }
                 })

@@ -206,6 +206,46 @@ fn the_central_pick_oracle_succeeds_and_is_a_function_of_the_scene() {
 }
 
 #[test]
+fn the_canonical_pick_is_the_same_point_of_the_object_at_every_yaw() {
+    let tasks: Vec<String> = LEVEL1_TASKS.iter().map(|s| s.to_string()).collect();
+    let jobs = make_jobs(&tasks, 10, 100, PolicyKind::OracleCanonical);
+    let report = pool(2).run(jobs, |_| {}).expect("run");
+    assert_every_task_succeeds(&summarize(&report.records), 0.9);
+    // Turn rotate's letter about its origin in twelve steps and read both rules' pick points in
+    // the letter's own frame: the canonical one stays put, the world-axes one moves (the
+    // reason for the rule).
+    let module = EnvModule::default();
+    let _env = PyEnv::new(&module, "rotate", 0).expect("make");
+    let code = c"
+import math
+import numpy as np
+import vima_sim
+env = vima_sim.make('rotate', seed=0)
+for seed, shape in ((2, 'letter A'), (7, 'letter V'), (10, 'letter G')):
+    env.seed(seed)
+    env.reset()
+    oracle = env.task.oracle(env)
+    g = env.task.oracle_goals(env)[0].obj
+    assert env.meta_info['obj_id_to_info'][g]['obj_name'] == shape, (seed, shape)
+    pos, yaw0 = env.pose(g)
+    def local(pt):
+        p, yaw = env.pose(g)
+        d = pt - p[:2]
+        c, s = math.cos(yaw), math.sin(yaw)
+        return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+    canonical, central = [], []
+    for k in range(12):
+        env.teleport(g, pos[:2], yaw0 + k * math.pi / 6)
+        canonical.append(local(oracle.canonical_point(g)))
+        central.append(local(oracle.central_point(g)))
+    spread = lambda v: max(float(np.linalg.norm(a - v[0])) for a in v)
+    assert spread(canonical) < 1e-9, (shape, 'canonical', spread(canonical))
+    assert spread(central) > 0.02, (shape, 'central', spread(central))
+";
+    pyo3::Python::attach(|py| py.run(code, None, None)).unwrap_or_else(|e| panic!("{e}"));
+}
+
+#[test]
 fn prompts_assets_and_observations_match_the_spec() {
     let module = EnvModule::default();
     for task in LEVEL1_TASKS {

@@ -21,6 +21,22 @@ def _wrap(a):
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
+def _depth(on, cap):
+    """Per cell of the boolean grid `on`: how many rings of cells around it (at most `cap`)
+    are all on."""
+    depth = np.zeros(on.shape, dtype=int)
+    cur = on.copy()
+    for k in range(1, cap + 1):
+        pad = np.pad(cur, 1, constant_values=False)
+        nxt = cur.copy()
+        for di in (0, 1, 2):
+            for dj in (0, 1, 2):
+                nxt &= pad[di:di + cur.shape[0], dj:dj + cur.shape[1]]
+        depth[nxt] = k
+        cur = nxt
+    return depth
+
+
 class GoalOracle:
     """Privileged oracle: pick a point on the first pending goal's object, place so that its
     origin (and yaw, where the goal has one) lands on the target."""
@@ -34,7 +50,12 @@ class GoalOracle:
         if not goals:
             return None
         g = goals[0]
-        at = self.pick_point(g.obj) if pick == "uniform" else self.central_point(g.obj)
+        if pick == "uniform":
+            at = self.pick_point(g.obj)
+        elif pick == "canonical":
+            at = self.canonical_point(g.obj)
+        else:
+            at = self.central_point(g.obj)
         if at is None:
             return None
         pos, yaw = env.pose(g.obj)
@@ -87,16 +108,7 @@ class GoalOracle:
         on = on.reshape(len(gx), len(gy))
         inside = ((gx[:, None] >= BOUNDS_LOW[0]) & (gx[:, None] <= BOUNDS_HIGH[0])
                   & (gy[None, :] >= BOUNDS_LOW[1]) & (gy[None, :] <= BOUNDS_HIGH[1]))
-        depth = np.zeros(on.shape, dtype=int)
-        cur = on.copy()
-        for k in range(1, cap + 1):
-            pad = np.pad(cur, 1, constant_values=False)
-            nxt = cur.copy()
-            for di in (0, 1, 2):
-                for dj in (0, 1, 2):
-                    nxt &= pad[di:di + cur.shape[0], dj:dj + cur.shape[1]]
-            depth[nxt] = k
-            cur = nxt
+        depth = _depth(on, cap)
         ok = on & inside
         if not ok.any():
             return None
@@ -105,6 +117,45 @@ class GoalOracle:
                 for i, j in zip(*np.nonzero(ok & (depth == best)))]
         _, x, y = min(cand)
         return np.array([x, y])
+
+    def canonical_point(self, bid, cells=24, cap=3):
+        """`central_point` on a grid fixed to the object (its origin, yaw and size) instead of
+        the world's, so it is the same point of the object whatever its pose: in world axes the
+        choice between two equally central places (the legs of an A, the arms of an L) flips
+        with the yaw, and a policy imitating it learns the blend, which misses the object. The
+        grid is symmetric about the origin and distances are exact, so such ties always go to
+        the smallest object-frame x, then y."""
+        env = self.env
+        pos, yaw = env.pose(bid)
+        size = env.objects[bid].size
+        step = max(size[0], size[1]) / cells
+        n = int(math.ceil(math.hypot(size[0], size[1]) / step))
+        u = step * np.arange(-n, n + 1)
+        lx, ly = np.meshgrid(u, u, indexing="ij")
+        c, s = math.cos(yaw), math.sin(yaw)
+        wx, wy = pos[0] + c * lx - s * ly, pos[1] + s * lx + c * ly
+        src = [[x, y, PLACE_HEIGHT] for x, y in zip(wx.ravel(), wy.ravel())]
+        dst = [[x, y, -0.01] for x, y in zip(wx.ravel(), wy.ravel())]
+        rays = p.rayTestBatch(src, dst, physicsClientId=env.client)
+        z = np.full(len(rays), -1.0)
+        on = np.zeros(len(rays), dtype=bool)
+        for i, hit in enumerate(rays):
+            if hit[0] == bid:
+                on[i], z[i] = True, hit[3][2]
+        if not on.any():
+            return None
+        on &= z > z[on].max() - 0.004
+        on = on.reshape(lx.shape)
+        inside = ((wx >= BOUNDS_LOW[0]) & (wx <= BOUNDS_HIGH[0])
+                  & (wy >= BOUNDS_LOW[1]) & (wy <= BOUNDS_HIGH[1]))
+        depth = _depth(on, cap)
+        ok = on & inside
+        if not ok.any():
+            return None
+        best = depth[ok].max()
+        i, j = min(zip(*np.nonzero(ok & (depth == best))),
+                   key=lambda ij: (np.hypot(lx[ij], ly[ij]), lx[ij], ly[ij]))
+        return np.array([wx[i, j], wy[i, j]])
 
 
 class Task:
