@@ -462,19 +462,16 @@ impl Oracle for PyEnv {
             let a = env
                 .getattr("task")
                 .and_then(|t| t.call_method1("oracle", (env,)))
-                .and_then(|o| match pick {
-                    // The benchmark's own call, so upstream VIMA-Bench modules work unchanged.
-                    crate::env::PickRule::Uniform => o.call_method1("act", (obs,)),
-                    rule @ (crate::env::PickRule::Central | crate::env::PickRule::Canonical) => {
-                        let kw = pyo3::types::PyDict::new(py);
-                        let name = if rule == crate::env::PickRule::Central {
-                            "central"
-                        } else {
-                            "canonical"
-                        };
-                        kw.set_item("pick", name)?;
-                        o.call_method("act", (obs,), Some(&kw))
-                    }
+                .and_then(|o| {
+                    let rule = match pick {
+                        // The benchmark's own call, so upstream VIMA-Bench modules work unchanged.
+                        crate::env::PickRule::Uniform => return o.call_method1("act", (obs,)),
+                        crate::env::PickRule::Central => "central",
+                        crate::env::PickRule::Canonical => "canonical",
+                    };
+                    let kw = pyo3::types::PyDict::new(py);
+                    kw.set_item("pick", rule)?;
+                    o.call_method("act", (obs,), Some(&kw))
                 })
                 .map_err(py_err)?;
             if a.is_none() {
