@@ -37,6 +37,23 @@ def _depth(on, cap):
     return depth
 
 
+def _top_cells(env, bid, wx, wy):
+    """Which points of the grid (`wx`, `wy`) a downward ray meets on `bid`'s top surface (within
+    4 mm of its highest hit), or None if no ray meets it."""
+    src = [[x, y, PLACE_HEIGHT] for x, y in zip(wx.ravel(), wy.ravel())]
+    dst = [[x, y, -0.01] for x, y in zip(wx.ravel(), wy.ravel())]
+    rays = p.rayTestBatch(src, dst, physicsClientId=env.client)
+    z = np.full(len(rays), -1.0)
+    on = np.zeros(len(rays), dtype=bool)
+    for i, hit in enumerate(rays):
+        if hit[0] == bid:
+            on[i], z[i] = True, hit[3][2]
+    if not on.any():
+        return None
+    on &= z > z[on].max() - 0.004
+    return on.reshape(wx.shape)
+
+
 class GoalOracle:
     """Privileged oracle: pick a point on the first pending goal's object, place so that its
     origin (and yaw, where the goal has one) lands on the target."""
@@ -94,18 +111,9 @@ class GoalOracle:
         cx, cy, hx, hy = env.aabb_xy(bid)
         gx = np.arange(cx - hx, cx + hx + 1e-9, step)
         gy = np.arange(cy - hy, cy + hy + 1e-9, step)
-        src = [[x, y, PLACE_HEIGHT] for x in gx for y in gy]
-        dst = [[x, y, -0.01] for x in gx for y in gy]
-        rays = p.rayTestBatch(src, dst, physicsClientId=env.client)
-        z = np.full(len(rays), -1.0)
-        on = np.zeros(len(rays), dtype=bool)
-        for i, r in enumerate(rays):
-            if r[0] == bid:
-                on[i], z[i] = True, r[3][2]
-        if not on.any():
+        on = _top_cells(env, bid, *np.meshgrid(gx, gy, indexing="ij"))
+        if on is None:
             return None
-        on &= z > z[on].max() - 0.004
-        on = on.reshape(len(gx), len(gy))
         inside = ((gx[:, None] >= BOUNDS_LOW[0]) & (gx[:, None] <= BOUNDS_HIGH[0])
                   & (gy[None, :] >= BOUNDS_LOW[1]) & (gy[None, :] <= BOUNDS_HIGH[1]))
         depth = _depth(on, cap)
@@ -134,18 +142,9 @@ class GoalOracle:
         lx, ly = np.meshgrid(u, u, indexing="ij")
         c, s = math.cos(yaw), math.sin(yaw)
         wx, wy = pos[0] + c * lx - s * ly, pos[1] + s * lx + c * ly
-        src = [[x, y, PLACE_HEIGHT] for x, y in zip(wx.ravel(), wy.ravel())]
-        dst = [[x, y, -0.01] for x, y in zip(wx.ravel(), wy.ravel())]
-        rays = p.rayTestBatch(src, dst, physicsClientId=env.client)
-        z = np.full(len(rays), -1.0)
-        on = np.zeros(len(rays), dtype=bool)
-        for i, hit in enumerate(rays):
-            if hit[0] == bid:
-                on[i], z[i] = True, hit[3][2]
-        if not on.any():
+        on = _top_cells(env, bid, wx, wy)
+        if on is None:
             return None
-        on &= z > z[on].max() - 0.004
-        on = on.reshape(lx.shape)
         inside = ((wx >= BOUNDS_LOW[0]) & (wx <= BOUNDS_HIGH[0])
                   & (wy >= BOUNDS_LOW[1]) & (wy <= BOUNDS_HIGH[1]))
         depth = _depth(on, cap)
