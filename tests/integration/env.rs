@@ -181,12 +181,17 @@ fn assert_every_task_succeeds(summary: &[TaskSummary], min: f64) {
     }
 }
 
-#[test]
-fn the_central_pick_oracle_succeeds_and_is_a_function_of_the_scene() {
+/// A deterministic-pick oracle solves at least 90% of 10 episodes of every task.
+fn assert_solves_every_task(kind: PolicyKind) {
     let tasks: Vec<String> = LEVEL1_TASKS.iter().map(|s| s.to_string()).collect();
-    let jobs = make_jobs(&tasks, 10, 100, PolicyKind::OracleCentral);
+    let jobs = make_jobs(&tasks, 10, 100, kind);
     let report = pool(2).run(jobs, |_| {}).expect("run");
     assert_every_task_succeeds(&summarize(&report.records), 0.9);
+}
+
+#[test]
+fn the_central_pick_oracle_succeeds_and_is_a_function_of_the_scene() {
+    assert_solves_every_task(PolicyKind::OracleCentral);
     // The uniform draw moves with the env's random stream; the central point does not: the
     // same scene gives the same first action whatever the stream did before.
     let module = EnvModule::default();
@@ -207,10 +212,7 @@ fn the_central_pick_oracle_succeeds_and_is_a_function_of_the_scene() {
 
 #[test]
 fn the_canonical_pick_is_the_same_point_of_the_object_at_every_yaw() {
-    let tasks: Vec<String> = LEVEL1_TASKS.iter().map(|s| s.to_string()).collect();
-    let jobs = make_jobs(&tasks, 10, 100, PolicyKind::OracleCanonical);
-    let report = pool(2).run(jobs, |_| {}).expect("run");
-    assert_every_task_succeeds(&summarize(&report.records), 0.9);
+    assert_solves_every_task(PolicyKind::OracleCanonical);
     // Turn rotate's letter about its origin in twelve steps and read both rules' pick points in
     // the letter's own frame: the canonical one stays put, the world-axes one moves (the
     // reason for the rule).
