@@ -78,8 +78,10 @@ pub struct TrainArgs {
     /// JSON file with every hidden size (`PolicySizes`; `vocab` is taken from the tokenizer).
     #[arg(long)]
     pub sizes: Option<PathBuf>,
-    /// Start from this checkpoint's weights (same sizes) with a fresh optimiser and schedule,
-    /// instead of a random initialisation: a second stage after a finished run.
+    /// Start from this checkpoint's weights with a fresh optimiser and schedule, instead of a
+    /// random initialisation: a later stage after a finished run. Sizes must match, except
+    /// that `bbox_hidden` and `action_hidden` may be larger: those layers are widened without
+    /// changing the policy's outputs.
     #[arg(long, value_name = "CHECKPOINT")]
     pub init: Option<PathBuf>,
     /// Train on failed episodes too.

@@ -361,13 +361,24 @@ impl Trainer {
         Self::from_weights(config, w, 0, Vec::new(), None)
     }
 
-    /// A policy whose weights start from `init` (a checkpoint of the same sizes), with a fresh
-    /// optimiser and schedule: a second training stage. Every tensor of `config.sizes` must be
-    /// in `init` with its shape, and nothing else may be.
+    /// A policy whose weights start from `init` with a fresh optimiser and schedule: a later
+    /// training stage. Every tensor of `config.sizes` must be in `init`, and nothing else may
+    /// be. Shapes must match, except that the bbox MLPs and the action decoder may be wider in
+    /// `config.sizes` than in `init`: they are widened without changing what the policy
+    /// computes (see [`widen`]).
     pub fn from_init(config: TrainConfig, init: &Weights) -> Result<Self> {
+        // The new units' starting values (a few ms even when nothing is widened).
+        let fresh = init_weights(&config.sizes, config.seed)?;
         let mut tensors = BTreeMap::new();
         for (k, shape, dtype) in config.sizes.keys() {
-            let t = init.get(&k, &shape)?;
+            let old = init.any(&k)?;
+            let t = if old.dims() == shape.as_slice() {
+                old
+            } else if WIDENABLE.iter().any(|p| k.starts_with(p)) {
+                widen(&k, &old, &fresh.get(&k, &shape)?)?
+            } else {
+                init.get(&k, &shape)?
+            };
             let t = t.to_dtype(if dtype == "int64" {
                 DType::I64
             } else {
@@ -562,6 +573,52 @@ impl Trainer {
             Some((&all, meta.step)),
         )
     }
+}
+
+/// Key prefixes whose shapes depend only on the bbox MLP and action decoder widths.
+const WIDENABLE: [&str; 3] = [
+    "obj_encoder.bbox_mlp.",
+    "obj_encoder.pre_transformer_layer.",
+    "action_decoder.",
+];
+
+/// `old` (a weight `[out, in]` or a bias `[out]`) grown to the shape of `fresh`, a freshly
+/// initialised tensor of the wider policy: `old` fills the leading block, the new inputs of
+/// the old outputs get zero weights, and the new outputs keep their fresh initialisation.
+/// Each old unit then sees only old units, so it computes what it did, and the new units reach
+/// the outputs only through zero weights: the widened policy computes the same actions (up to
+/// the rounding of longer sums) while every new weight gets a gradient. The leading-block rule
+/// is right for `pre_transformer_layer` because its input is `[vit, bbox]` and only the bbox
+/// part grows.
+pub fn widen(key: &str, old: &Tensor, fresh: &Tensor) -> Result<Tensor> {
+    let (od, nd) = (old.dims(), fresh.dims());
+    if od.len() != nd.len() || od.iter().zip(nd).any(|(o, n)| o > n) {
+        return Err(ModelError::WrongShape {
+            key: key.to_string(),
+            expected: format!("{nd:?} or a narrower shape to widen"),
+            found: od.to_vec(),
+        });
+    }
+    let (rows, cols) = match *od {
+        [r] => (r, 1),
+        [r, c] => (r, c),
+        _ => {
+            return Err(ModelError::WrongShape {
+                key: key.to_string(),
+                expected: "1 or 2 dims".into(),
+                found: od.to_vec(),
+            })
+        }
+    };
+    let ncols = if nd.len() == 2 { nd[1] } else { 1 };
+    let o = old.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    let mut v = fresh.flatten_all()?.to_vec1::<f32>()?;
+    for r in 0..rows {
+        let row = &mut v[r * ncols..(r + 1) * ncols];
+        row[..cols].copy_from_slice(&o[r * cols..(r + 1) * cols]);
+        row[cols..].fill(0.0);
+    }
+    Ok(Tensor::from_vec(v, nd, fresh.device())?)
 }
 
 /// Greedy accuracy per step over `data`: the fraction of (step, dim) bins predicted exactly.

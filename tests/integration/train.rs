@@ -105,6 +105,70 @@ fn a_second_stage_starts_from_the_first_stages_weights() {
 }
 
 #[test]
+fn a_later_stage_widens_the_bbox_mlps_and_action_decoder_without_changing_the_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = samples();
+    let mut tr = Trainer::new(config(3)).unwrap();
+    for _ in 0..5 {
+        tr.train_step(&data).unwrap();
+    }
+    let p = dir.path().join("narrow.safetensors");
+    tr.save_checkpoint(&p).unwrap();
+    let narrow = tr.eval_loss(&data).unwrap();
+    let ck = vima_harness::model::checkpoint::load(&p).unwrap();
+
+    let mut cfg = config(4);
+    let (bh, ah) = (cfg.sizes.bbox_hidden, cfg.sizes.action_hidden);
+    cfg.sizes.bbox_hidden = 2 * bh;
+    cfg.sizes.action_hidden = 3 * ah;
+    let mut wide = Trainer::from_init(cfg.clone(), &ck.weights).unwrap();
+    let loss = wide.eval_loss(&data).unwrap();
+    assert!(
+        (loss - narrow).abs() <= 1e-5 * narrow,
+        "widening changed the loss: {narrow} -> {loss}"
+    );
+    let block = |w: &vima_harness::model::Weights, rows: std::ops::Range<usize>, cols| {
+        let t = w
+            .tensors()
+            .get("obj_encoder.bbox_mlp.top.3.weight")
+            .unwrap()
+            .clone();
+        let t = t.narrow(0, rows.start, rows.len()).unwrap();
+        let t: candle_core::Tensor = match cols {
+            Some((a, n)) => t.narrow(1, a, n).unwrap(),
+            None => t,
+        };
+        t.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let w = wide.weights();
+    assert_eq!(
+        block(&w, 0..bh, Some((bh, bh))),
+        0.0,
+        "old units read new ones"
+    );
+    assert!(block(&w, bh..2 * bh, None) > 0.0, "new units start at zero");
+    // The new weights train: the zero block gets a gradient.
+    for _ in 0..3 {
+        wide.train_step(&data).unwrap();
+    }
+    assert!(block(&wide.weights(), 0..bh, Some((bh, bh))) > 0.0);
+    assert!(wide.eval_loss(&data).unwrap() < narrow);
+
+    // Narrowing is refused with the tensor named.
+    let mut cfg = config(4);
+    cfg.sizes.bbox_hidden = bh / 2;
+    let err = Trainer::from_init(cfg, &ck.weights)
+        .err()
+        .expect("narrower");
+    assert!(err.to_string().contains("bbox_mlp"), "{err}");
+}
+
+#[test]
 fn a_batch_cut_into_parts_gives_the_same_gradient_and_stays_deterministic() {
     let data = samples();
     let tr = Trainer::new(config(5)).unwrap();
