@@ -367,7 +367,8 @@ impl Trainer {
     /// `config.sizes` than in `init`: they are widened without changing what the policy
     /// computes (see [`widen`]).
     pub fn from_init(config: TrainConfig, init: &Weights) -> Result<Self> {
-        // The new units' starting values (a few ms even when nothing is widened).
+        // The new units' starting values; made even when nothing is widened (one pass of the
+        // init, small next to loading the demos).
         let fresh = init_weights(&config.sizes, config.seed)?;
         let mut tensors = BTreeMap::new();
         for (k, shape, dtype) in config.sizes.keys() {
