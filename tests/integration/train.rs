@@ -127,18 +127,11 @@ fn a_later_stage_widens_the_bbox_mlps_and_action_decoder_without_changing_the_ou
         (loss - narrow).abs() <= 1e-5 * narrow,
         "widening changed the loss: {narrow} -> {loss}"
     );
-    let block = |w: &vima_harness::model::Weights, rows: std::ops::Range<usize>, cols| {
-        let t = w
-            .tensors()
-            .get("obj_encoder.bbox_mlp.top.3.weight")
-            .unwrap()
-            .clone();
-        let t = t.narrow(0, rows.start, rows.len()).unwrap();
-        let t: candle_core::Tensor = match cols {
-            Some((a, n)) => t.narrow(1, a, n).unwrap(),
-            None => t,
-        };
-        t.abs()
+    // The largest magnitude in a block of the bbox MLP's middle layer.
+    let block = |w: &vima_harness::model::Weights, (r, nr): (usize, usize), (c, nc)| {
+        let t = &w.tensors()["obj_encoder.bbox_mlp.top.3.weight"];
+        let b = t.narrow(0, r, nr).unwrap().narrow(1, c, nc).unwrap();
+        b.abs()
             .unwrap()
             .max_all()
             .unwrap()
@@ -146,17 +139,16 @@ fn a_later_stage_widens_the_bbox_mlps_and_action_decoder_without_changing_the_ou
             .unwrap()
     };
     let w = wide.weights();
-    assert_eq!(
-        block(&w, 0..bh, Some((bh, bh))),
-        0.0,
-        "old units read new ones"
+    assert_eq!(block(&w, (0, bh), (bh, bh)), 0.0, "old units read new ones");
+    assert!(
+        block(&w, (bh, bh), (0, 2 * bh)) > 0.0,
+        "new units start at zero"
     );
-    assert!(block(&w, bh..2 * bh, None) > 0.0, "new units start at zero");
     // The new weights train: the zero block gets a gradient.
     for _ in 0..3 {
         wide.train_step(&data).unwrap();
     }
-    assert!(block(&wide.weights(), 0..bh, Some((bh, bh))) > 0.0);
+    assert!(block(&wide.weights(), (0, bh), (bh, bh)) > 0.0);
     assert!(wide.eval_loss(&data).unwrap() < narrow);
 
     // Narrowing is refused with the tensor named.
