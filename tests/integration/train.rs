@@ -76,18 +76,24 @@ fn a_tiny_training_run_lowers_the_loss() {
     );
 }
 
+/// Five steps of a first stage (seed 3), saved under `dir` and loaded back: its loss and the
+/// saved checkpoint, for the later-stage tests to start from.
+fn first_stage(dir: &Path, data: &[Sample]) -> (f32, vima_harness::model::checkpoint::Checkpoint) {
+    let mut tr = Trainer::new(config(3)).unwrap();
+    for _ in 0..5 {
+        tr.train_step(data).unwrap();
+    }
+    let p = dir.join("stage1.safetensors");
+    tr.save_checkpoint(&p).unwrap();
+    let loss = tr.eval_loss(data).unwrap();
+    (loss, vima_harness::model::checkpoint::load(&p).unwrap())
+}
+
 #[test]
 fn a_second_stage_starts_from_the_first_stages_weights() {
     let dir = tempfile::tempdir().unwrap();
     let data = samples();
-    let mut tr = Trainer::new(config(3)).unwrap();
-    for _ in 0..5 {
-        tr.train_step(&data).unwrap();
-    }
-    let p = dir.path().join("stage1.safetensors");
-    tr.save_checkpoint(&p).unwrap();
-    let first = tr.eval_loss(&data).unwrap();
-    let ck = vima_harness::model::checkpoint::load(&p).unwrap();
+    let (first, ck) = first_stage(dir.path(), &data);
     // Another seed: the weights must come from the file, not from a fresh initialisation.
     let stage2 = Trainer::from_init(config(4), &ck.weights).unwrap();
     assert_eq!(stage2.step, 0);
@@ -108,14 +114,7 @@ fn a_second_stage_starts_from_the_first_stages_weights() {
 fn a_later_stage_widens_the_bbox_mlps_and_action_decoder_without_changing_the_outputs() {
     let dir = tempfile::tempdir().unwrap();
     let data = samples();
-    let mut tr = Trainer::new(config(3)).unwrap();
-    for _ in 0..5 {
-        tr.train_step(&data).unwrap();
-    }
-    let p = dir.path().join("narrow.safetensors");
-    tr.save_checkpoint(&p).unwrap();
-    let narrow = tr.eval_loss(&data).unwrap();
-    let ck = vima_harness::model::checkpoint::load(&p).unwrap();
+    let (narrow, ck) = first_stage(dir.path(), &data);
 
     let mut cfg = config(4);
     let (bh, ah) = (cfg.sizes.bbox_hidden, cfg.sizes.action_hidden);
