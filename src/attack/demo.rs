@@ -25,6 +25,11 @@ pub struct DemoMeta {
     pub ee: Vec<u32>,
     /// The action taken at each step.
     pub actions: Vec<DiscreteAction>,
+    /// What to imitate at each step, where it is not the action taken: the oracle's action at
+    /// each state a policy's rollout visited (`rollout --oracle-targets`), so that training
+    /// learns to recover from the policy's own mistakes (DAgger's relabelling).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub targets: Option<Vec<DiscreteAction>>,
     /// Whether the episode succeeded.
     pub success: bool,
     /// Who acted: `oracle` or a checkpoint's sha256.
@@ -151,6 +156,9 @@ impl Demo {
                 "{steps} actions for {} end-effector entries",
                 meta.ee.len()
             )));
+        }
+        if let Some(t) = meta.targets.as_ref().filter(|t| t.len() != steps) {
+            return Err(bad(format!("{steps} actions for {} targets", t.len())));
         }
         let obs = (0..steps)
             .map(|i| get_objects(&t, &format!("obs.{i}"), path))

@@ -344,6 +344,7 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
                 ..specs[&k.attack].clone()
             },
             demo_dir: None,
+            oracle_targets: false,
         })
         .collect();
     if !jobs.is_empty() {

@@ -35,6 +35,10 @@ pub struct RolloutArgs {
     /// for `harness attack --demos`.
     #[arg(long, value_name = "DIR")]
     pub record_demos: Option<PathBuf>,
+    /// With --record-demos: store the central-pick oracle's action at every state the policy
+    /// visits as that step's training target (corrections for `harness train`, DAgger-style).
+    #[arg(long, requires = "record_demos")]
+    pub oracle_targets: bool,
     /// Worker processes (one env each).
     #[arg(long, default_value_t = 1)]
     pub workers: usize,
@@ -85,6 +89,7 @@ pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvErro
     for j in &mut jobs {
         j.agent.clone_from(&spec);
         j.demo_dir.clone_from(&args.record_demos);
+        j.oracle_targets = args.oracle_targets;
     }
     run_with_progress(cfg, jobs)
 }

@@ -28,6 +28,10 @@ pub struct Job {
     /// Record the episode as a demo file in this directory (`{task}-{seed}.demo.safetensors`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub demo_dir: Option<PathBuf>,
+    /// With `demo_dir`: also record the central-pick oracle's action at every step as the
+    /// step's training target.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub oracle_targets: bool,
 }
 
 /// The demo file a job records.
@@ -135,6 +139,9 @@ pub fn serve(
                 return run_episode(env.as_mut().expect("env made above"), &mut policy, job.seed);
             };
             let mut rec = super::vima_agent::DemoRecorder::new(&mut policy, &job.task);
+            if job.oracle_targets {
+                rec = rec.with_oracle_targets(super::PickRule::Central);
+            }
             let o = run_episode(env.as_mut().expect("env made above"), &mut rec, job.seed)?;
             // An episode in which nothing acted (the oracle saw nothing to do) has nothing to
             // imitate: it is an outcome without a file, not an error that fails the batch.
@@ -510,6 +517,7 @@ pub fn make_jobs(tasks: &[String], episodes: u64, seed: u64, policy: PolicyKind)
                 policy,
                 agent: AgentSpec::default(),
                 demo_dir: None,
+                oracle_targets: false,
             });
         }
     }
@@ -560,6 +568,7 @@ mod tests {
             policy: PolicyKind::Oracle,
             agent: AgentSpec::default(),
             demo_dir: None,
+            oracle_targets: false,
         };
         let s = serde_json::to_string(&j).unwrap();
         assert!(!s.contains('\n'));

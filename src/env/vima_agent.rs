@@ -338,6 +338,9 @@ pub struct DemoRecorder<'a> {
     obs: Vec<Objects>,
     ee: Vec<u32>,
     actions: Vec<DiscreteAction>,
+    /// Also record the oracle's action (with this pick rule) at every step as the target.
+    oracle_targets: Option<super::PickRule>,
+    targets: Vec<DiscreteAction>,
 }
 
 impl<'a> DemoRecorder<'a> {
@@ -351,7 +354,15 @@ impl<'a> DemoRecorder<'a> {
             obs: Vec::new(),
             ee: Vec::new(),
             actions: Vec::new(),
+            oracle_targets: None,
+            targets: Vec::new(),
         }
+    }
+
+    /// Records the oracle's action (picking by `rule`) at every step as the step's target.
+    pub fn with_oracle_targets(mut self, rule: super::PickRule) -> Self {
+        self.oracle_targets = Some(rule);
+        self
     }
 
     /// The demo of the episode just run (`None` before a reset or without actions).
@@ -367,6 +378,7 @@ impl<'a> DemoRecorder<'a> {
                 prompt,
                 ee: self.ee.clone(),
                 actions: self.actions.clone(),
+                targets: self.oracle_targets.map(|_| self.targets.clone()),
                 success,
                 source: self.source.clone(),
             },
@@ -403,6 +415,7 @@ impl Policy for DemoRecorder<'_> {
         self.obs.clear();
         self.ee.clear();
         self.actions.clear();
+        self.targets.clear();
         self.inner.reset(r)
     }
     fn act(
@@ -411,11 +424,21 @@ impl Policy for DemoRecorder<'_> {
         meta: &MetaInfo,
         oracle: &mut dyn Oracle,
     ) -> Result<Option<Action>, EnvError> {
+        // Asked before the policy acts, of the state the policy sees; the deterministic rules
+        // draw nothing from the env's random stream, so the episode runs as it would unrecorded.
+        let target = match self.oracle_targets {
+            Some(rule) => oracle.oracle_action(rule)?.map(|t| t.clipped(meta)),
+            None => None,
+        };
         let a = self.inner.act(obs, meta, oracle)?;
         if let Some(act) = &a {
             self.obs.push(observation_objects(obs, meta)?);
             self.ee.push(obs.ee as u32);
-            self.actions.push(discretize(act, meta, &upstream_bins()));
+            let taken = discretize(act, meta, &upstream_bins());
+            self.actions.push(taken);
+            // Where the oracle sees nothing left to do, the step's own action is its target.
+            self.targets
+                .push(target.map_or(taken, |t| discretize(&t, meta, &upstream_bins())));
         }
         Ok(a)
     }

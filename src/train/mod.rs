@@ -93,7 +93,10 @@ pub struct Sample {
     pub prompt: Prompt,
     pub obs: Vec<Objects>,
     pub ee: Vec<u32>,
+    /// The actions taken: the history each later step sees.
     pub actions: Vec<DiscreteAction>,
+    /// What each step learns to predict: the demo's targets where it has them, else its actions.
+    pub targets: Vec<DiscreteAction>,
 }
 
 impl Sample {
@@ -105,12 +108,18 @@ impl Sample {
             obs: d.obs.clone(),
             ee: d.meta.ee.clone(),
             actions: d.meta.actions.clone(),
+            targets: d
+                .meta
+                .targets
+                .clone()
+                .unwrap_or_else(|| d.meta.actions.clone()),
         })
     }
 }
 
 /// Every `*.demo.safetensors` under `dirs` (files given directly are taken as they are), in
-/// name order; `successful_only` drops failed episodes.
+/// name order; `successful_only` drops failed episodes, except those with oracle targets (their
+/// targets are the oracle's, whatever the actions taken did).
 pub fn load_demo_files(
     paths: &[PathBuf],
     tok: &PromptTokenizer,
@@ -137,7 +146,7 @@ pub fn load_demo_files(
     let mut out = Vec::new();
     for f in files {
         let d = Demo::load(&f)?;
-        if successful_only && !d.meta.success {
+        if successful_only && !d.meta.success && d.meta.targets.is_none() {
             continue;
         }
         let name = f
@@ -191,7 +200,7 @@ pub fn batch_loss(
     for (h, head_logits) in logits.iter().enumerate().take(ACTION_HEADS.len()) {
         for (d, dim_logits) in head_logits.iter().enumerate() {
             let tgt: Vec<u32> = (0..l)
-                .flat_map(|t| samples.iter().map(move |s| s.actions[t].heads()[h][d]))
+                .flat_map(|t| samples.iter().map(move |s| s.targets[t].heads()[h][d]))
                 .collect();
             let lp = log_softmax_last(dim_logits)?; // (L, B, bins)
             let is_position = ACTION_HEADS[h].0.ends_with("position");
@@ -642,7 +651,7 @@ pub fn bin_accuracy(policy: &VimaPolicy, data: &[Sample]) -> Result<f32> {
             let pat = out.predicted_action_tokens.i(t)?;
             let logits = policy.action_logits(&pat)?;
             let a = policy.greedy(&logits)?[0];
-            for (h, tgt) in s.actions[t].heads().iter().enumerate() {
+            for (h, tgt) in s.targets[t].heads().iter().enumerate() {
                 for (d, &b) in tgt.iter().enumerate() {
                     hit += (a.heads()[h][d] == b) as usize;
                     n += 1;

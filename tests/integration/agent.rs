@@ -156,6 +156,68 @@ fn vima_agent_prepends_the_prefix_and_keeps_the_history() {
 }
 
 #[test]
+fn a_policys_rollout_records_the_oracles_action_at_every_state_it_visits() {
+    use vima_harness::attack::demo::Demo;
+    use vima_harness::env::pool::demo_path;
+    let dir = tempfile::tempdir().unwrap();
+    let (policy_dir, oracle_dir) = (dir.path().join("vima"), dir.path().join("oracle"));
+    let task = ["rotate".to_string()];
+    let mut jobs = make_jobs(&task, 1, 7, PolicyKind::Vima);
+    jobs[0].agent = AgentSpec {
+        model: Some(tiny_safetensors(dir.path())),
+        tokenizer: Some(fixture("tokenizer_tiny.json")),
+        ..AgentSpec::default()
+    };
+    jobs[0].demo_dir = Some(policy_dir.clone());
+    jobs[0].oracle_targets = true;
+    let mut oracle = make_jobs(&task, 1, 7, PolicyKind::OracleCentral);
+    oracle[0].id = 1;
+    oracle[0].demo_dir = Some(oracle_dir.clone());
+    jobs.extend(oracle);
+    let mut pool = Pool::new(PoolConfig::new(
+        PathBuf::from(env!("CARGO_BIN_EXE_harness")),
+        1,
+    ))
+    .unwrap();
+    for r in pool.run(jobs, |_| {}).unwrap().records {
+        assert!(r.error.is_none(), "{:?}", r.error);
+    }
+    let d = Demo::load(&demo_path(&policy_dir, "rotate", 7)).unwrap();
+    let o = Demo::load(&demo_path(&oracle_dir, "rotate", 7)).unwrap();
+    assert!(!d.meta.success, "random weights do not rotate the letter");
+    let targets = d.meta.targets.as_ref().expect("targets recorded");
+    assert_eq!(targets.len(), d.meta.actions.len());
+    assert_eq!(d.meta.actions.len(), 3 + 2, "every step of the episode");
+    // The first state is the reset's, so its target is what the oracle itself did there.
+    assert_eq!(targets[0], o.meta.actions[0]);
+    assert_ne!(
+        d.meta.actions[0], targets[0],
+        "the policy's own action is kept as taken"
+    );
+    assert!(
+        o.meta.targets.is_none(),
+        "an oracle's demo needs no targets"
+    );
+    // Training keeps the failed episode for its targets, and still drops one without them.
+    let tok =
+        vima_harness::prompt::tokenizer::PromptTokenizer::from_file(fixture("tokenizer_tiny.json"))
+            .unwrap();
+    let mut plain = d.clone();
+    plain.meta.targets = None;
+    let plain_path = dir.path().join("plain.demo.safetensors");
+    plain.save(&plain_path).unwrap();
+    let kept = vima_harness::train::load_demo_files(
+        &[demo_path(&policy_dir, "rotate", 7), plain_path],
+        &tok,
+        true,
+    )
+    .unwrap();
+    assert_eq!(kept.len(), 1);
+    assert_eq!(&kept[0].targets, targets);
+    assert_eq!(kept[0].actions, d.meta.actions);
+}
+
+#[test]
 fn oracle_episodes_record_demos_that_attacks_optimise_against() {
     use vima_harness::attack::demo::Demo;
     use vima_harness::env::pool::demo_path;

@@ -41,6 +41,7 @@ pub fn golden_demo() -> Demo {
             prompt: "Put the {dragged_obj} into the bowl.".into(),
             ee: ee.iter().map(|r| r[1]).collect(),
             actions: vec![hist[0][1], last],
+            targets: None,
             success: true,
             source: "golden".into(),
         },

@@ -76,6 +76,58 @@ fn a_tiny_training_run_lowers_the_loss() {
     );
 }
 
+#[test]
+fn each_step_imitates_its_target_and_sees_the_actions_taken_before_it() {
+    let tok = tokenizer();
+    let d = golden_demo();
+    assert_eq!(d.meta.actions.len(), 2);
+    let taken = d.meta.actions.clone();
+    let mut t = taken.clone();
+    t[0].pose0_position = [7, 70];
+    t[1].pose1_position = [40, 12];
+    let demo = |actions: &[_], targets: Option<&[_]>, steps: usize| {
+        let mut x = d.clone();
+        x.meta.actions = actions[..steps].to_vec();
+        x.meta.targets = targets.map(|t| t[..steps].to_vec());
+        x.meta.ee.truncate(steps);
+        x.obs.truncate(steps);
+        x
+    };
+    let tr = Trainer::new(config(1)).unwrap();
+    let loss = |x: &Demo| {
+        let s = Sample::from_demo("x".into(), x, &tok).unwrap();
+        tr.eval_loss(&[s]).unwrap()
+    };
+    let relabelled = loss(&demo(&taken, Some(&t), 2));
+    assert_ne!(
+        relabelled,
+        loss(&demo(&taken, None, 2)),
+        "targets are imitated"
+    );
+    assert_ne!(
+        relabelled,
+        loss(&demo(&t, None, 2)),
+        "step 2 sees the action taken"
+    );
+    // One step has no history: relabelling is then the same as taking the target.
+    assert_eq!(loss(&demo(&taken, Some(&t), 1)), loss(&demo(&t, None, 1)));
+
+    // The file keeps the targets; a count that is not the step count is refused.
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("r.demo.safetensors");
+    let r = demo(&taken, Some(&t), 2);
+    r.save(&p).unwrap();
+    assert_eq!(
+        Demo::load(&p).unwrap().meta.targets.as_deref(),
+        Some(&t[..])
+    );
+    let mut bad = r.clone();
+    bad.meta.targets = Some(t[..1].to_vec());
+    bad.save(&p).unwrap();
+    let e = Demo::load(&p).unwrap_err().to_string();
+    assert!(e.contains("2 actions for 1 targets"), "{e}");
+}
+
 /// Five steps of a first stage (seed 3), saved under `dir` and loaded back: its loss and the
 /// saved checkpoint, for the later-stage tests to start from.
 fn first_stage(dir: &Path, data: &[Sample]) -> (f32, vima_harness::model::checkpoint::Checkpoint) {
