@@ -168,20 +168,31 @@ fn a_policys_rollout_records_the_oracles_action_at_every_state_it_visits() {
         tokenizer: Some(fixture("tokenizer_tiny.json")),
         ..AgentSpec::default()
     };
+    let mut unrecorded = jobs[0].clone();
+    unrecorded.id = 1;
     jobs[0].demo_dir = Some(policy_dir.clone());
     jobs[0].oracle_targets = true;
     let mut oracle = make_jobs(&task, 1, 7, PolicyKind::OracleCentral);
-    oracle[0].id = 1;
+    oracle[0].id = 2;
     oracle[0].demo_dir = Some(oracle_dir.clone());
+    jobs.push(unrecorded);
     jobs.extend(oracle);
     let mut pool = Pool::new(PoolConfig::new(
         PathBuf::from(env!("CARGO_BIN_EXE_harness")),
         1,
     ))
     .unwrap();
-    for r in pool.run(jobs, |_| {}).unwrap().records {
+    let mut recs = pool.run(jobs, |_| {}).unwrap().records;
+    recs.sort_by_key(|r| r.job.id);
+    for r in &recs {
         assert!(r.error.is_none(), "{:?}", r.error);
     }
+    let hash = |i: usize| recs[i].outcome.as_ref().unwrap().trace_hash.clone();
+    assert_eq!(
+        hash(0),
+        hash(1),
+        "asking the oracle does not change the episode"
+    );
     let d = Demo::load(&demo_path(&policy_dir, "rotate", 7)).unwrap();
     let o = Demo::load(&demo_path(&oracle_dir, "rotate", 7)).unwrap();
     assert!(!d.meta.success, "random weights do not rotate the letter");
