@@ -338,8 +338,8 @@ pub struct DemoRecorder<'a> {
     obs: Vec<Objects>,
     ee: Vec<u32>,
     actions: Vec<DiscreteAction>,
-    /// Also record the oracle's action (with this pick rule) at every step as the target.
-    oracle_targets: Option<super::PickRule>,
+    /// Also record this oracle's action at every step as the target.
+    oracle_targets: Option<super::OraclePolicy>,
     targets: Vec<DiscreteAction>,
 }
 
@@ -361,7 +361,7 @@ impl<'a> DemoRecorder<'a> {
 
     /// Records the oracle's action (picking by `rule`) at every step as the step's target.
     pub fn with_oracle_targets(mut self, rule: super::PickRule) -> Self {
-        self.oracle_targets = Some(rule);
+        self.oracle_targets = Some(super::OraclePolicy { pick: rule });
         self
     }
 
@@ -426,19 +426,20 @@ impl Policy for DemoRecorder<'_> {
     ) -> Result<Option<Action>, EnvError> {
         // Asked before the policy acts, of the state the policy sees; the deterministic rules
         // draw nothing from the env's random stream, so the episode runs as it would unrecorded.
-        let target = match self.oracle_targets {
-            Some(rule) => oracle.oracle_action(rule)?.map(|t| t.clipped(meta)),
+        let target = match &mut self.oracle_targets {
+            Some(o) => o.act(obs, meta, oracle)?,
             None => None,
         };
         let a = self.inner.act(obs, meta, oracle)?;
         if let Some(act) = &a {
             self.obs.push(observation_objects(obs, meta)?);
             self.ee.push(obs.ee as u32);
-            let taken = discretize(act, meta, &upstream_bins());
+            let bins = upstream_bins();
+            let taken = discretize(act, meta, &bins);
             self.actions.push(taken);
             // Where the oracle sees nothing left to do, the step's own action is its target.
             self.targets
-                .push(target.map_or(taken, |t| discretize(&t, meta, &upstream_bins())));
+                .push(target.map_or(taken, |t| discretize(&t, meta, &bins)));
         }
         Ok(a)
     }
