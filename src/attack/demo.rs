@@ -27,7 +27,7 @@ pub struct DemoMeta {
     pub actions: Vec<DiscreteAction>,
     /// What to imitate at each step, where it is not the action taken: the oracle's action at
     /// each state a policy's rollout visited (`rollout --oracle-targets`), so that training
-    /// learns to recover from the policy's own mistakes (DAgger's relabelling).
+    /// can learn to recover from the policy's own mistakes (DAgger's relabelling).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub targets: Option<Vec<DiscreteAction>>,
     /// Whether the episode succeeded.
