@@ -143,17 +143,39 @@ pub fn load_demo_files(
         }
     }
     files.sort();
-    let mut out = Vec::new();
-    for f in files {
-        let d = Demo::load(&f)?;
-        if successful_only && !d.meta.success && d.meta.targets.is_none() {
-            continue;
+    // A file listed twice (to weight its task) is read once; the files are decoded on every
+    // core, and the samples come out in name order as before.
+    let mut unique = files.clone();
+    unique.dedup();
+    let loaded = per_core(&unique, |chunk| {
+        chunk
+            .iter()
+            .map(|f| {
+                let d = Demo::load(f)?;
+                if successful_only && !d.meta.success && d.meta.targets.is_none() {
+                    return Ok(None);
+                }
+                let name = f
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                Ok(Some(Sample::from_demo(name, &d, tok)?))
+            })
+            .collect::<Result<Vec<Option<Sample>>>>()
+    });
+    let mut by_file = Vec::with_capacity(unique.len());
+    for chunk in loaded {
+        by_file.extend(chunk?);
+    }
+    let mut out = Vec::with_capacity(files.len());
+    let mut u = 0;
+    for (i, f) in files.iter().enumerate() {
+        if i > 0 && *f != files[i - 1] {
+            u += 1;
         }
-        let name = f
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        out.push(Sample::from_demo(name, &d, tok)?);
+        if let Some(s) = &by_file[u] {
+            out.push(s.clone());
+        }
     }
     Ok(out)
 }
@@ -340,6 +362,15 @@ pub(crate) fn on_own_threads<T: Send, R: Send>(parts: Vec<T>, f: impl Fn(T) -> R
             .map(|h| h.join().expect("a training thread panicked"))
             .collect()
     })
+}
+
+/// `f` of `items` cut into one contiguous chunk per core, results in chunk order.
+fn per_core<T: Sync, R: Send>(items: &[T], f: impl Fn(&[T]) -> R + Sync) -> Vec<R> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    on_own_threads(
+        items.chunks(items.len().div_ceil(cores).max(1)).collect(),
+        f,
+    )
 }
 
 /// Training state metadata (the tensors hold weights and moments).
@@ -633,6 +664,18 @@ pub fn widen(key: &str, old: &Tensor, fresh: &Tensor) -> Result<Tensor> {
 
 /// Greedy accuracy per step over `data`: the fraction of (step, dim) bins predicted exactly.
 pub fn bin_accuracy(policy: &VimaPolicy, data: &[Sample]) -> Result<f32> {
+    // Counts are integers, so splitting the samples over the cores gives the same figure.
+    let (mut hit, mut n) = (0usize, 0usize);
+    for c in per_core(data, |c| bin_hits(policy, c)) {
+        let (h, k) = c?;
+        hit += h;
+        n += k;
+    }
+    Ok(hit as f32 / n.max(1) as f32)
+}
+
+/// Greedy action bins equal to the targets, and bins compared, over `data`.
+fn bin_hits(policy: &VimaPolicy, data: &[Sample]) -> Result<(usize, usize)> {
     let (mut hit, mut n) = (0usize, 0usize);
     for s in data {
         let l = s.actions.len();
@@ -659,7 +702,7 @@ pub fn bin_accuracy(policy: &VimaPolicy, data: &[Sample]) -> Result<f32> {
             }
         }
     }
-    Ok(hit as f32 / n.max(1) as f32)
+    Ok((hit, n))
 }
 
 #[cfg(test)]

@@ -217,15 +217,30 @@ fn a_policys_rollout_records_the_oracles_action_at_every_state_it_visits() {
     plain.meta.targets = None;
     let plain_path = dir.path().join("plain.demo.safetensors");
     plain.save(&plain_path).unwrap();
-    let kept = vima_harness::train::load_demo_files(
-        &[demo_path(&policy_dir, "rotate", 7), plain_path],
+    let corrected = demo_path(&policy_dir, "rotate", 7);
+    let kept =
+        vima_harness::train::load_demo_files(&[corrected.clone(), plain_path.clone()], &tok, true)
+            .unwrap();
+    assert_eq!(kept.len(), 1);
+    assert_eq!(&kept[0].targets, targets);
+    assert_eq!(kept[0].actions, d.meta.actions);
+    // A file listed twice is read once and sampled twice; a dropped one is dropped each time.
+    let twice = vima_harness::train::load_demo_files(
+        &[
+            plain_path.clone(),
+            corrected.clone(),
+            plain_path,
+            policy_dir,
+        ],
         &tok,
         true,
     )
     .unwrap();
-    assert_eq!(kept.len(), 1);
-    assert_eq!(&kept[0].targets, targets);
-    assert_eq!(kept[0].actions, d.meta.actions);
+    assert_eq!(twice.len(), 2);
+    for s in &twice {
+        assert_eq!(s.name, kept[0].name);
+        assert_eq!(s.targets, kept[0].targets);
+    }
 }
 
 #[test]
