@@ -117,6 +117,6 @@ pub fn format_rows(rows: &[BenchRow]) -> String {
 
 pub fn run(args: &BenchEnvArgs) -> Result<(), EnvError> {
     let rows = measure(args)?;
-    print!("{}", format_rows(&rows));
+    out!("{}", format_rows(&rows));
     Ok(())
 }

@@ -108,7 +108,7 @@ pub fn run(a: &BenchModelArgs) -> CliResult<u8> {
             .map(|i| PromptItem::Word(((i * 7919 + s * 104729) as u32) % vocab))
             .collect()
     };
-    println!(
+    outln!(
         "threads {}  shapes {}  (median of {} runs)",
         candle_core::utils::get_num_threads(),
         a.shapes,
@@ -126,7 +126,7 @@ pub fn run(a: &BenchModelArgs) -> CliResult<u8> {
         Ok(())
     })?;
     let fl = t5_flops(&p, a.prompts, a.prompt_tokens);
-    println!(
+    outln!(
         "prompt encoder  {:>3} prompts x {} tokens  {:>9.1} ms  {:>7.1} GFLOP/s",
         a.prompts,
         a.prompt_tokens,
@@ -150,7 +150,7 @@ pub fn run(a: &BenchModelArgs) -> CliResult<u8> {
         Ok(())
     })?;
     let fl = decoder_flops(&p, b, l, a.prompt_tokens);
-    println!(
+    outln!(
         "decoder pass    batch {b} x {l} tokens, prompt {}  {:>9.1} ms  {:>7.1} GFLOP/s",
         a.prompt_tokens,
         ms,
@@ -183,7 +183,7 @@ pub fn run(a: &BenchModelArgs) -> CliResult<u8> {
     // Backward costs about twice the forward.
     let fl = 3.0 * (t5_flops(&p, 1, lp) + decoder_flops(&p, 1, l, lp))
         + 2.0 * (a.prefix_tokens * p.t5.config.d_model * p.vocab_size()) as f64;
-    println!(
+    outln!(
         "one-hot grad    {} prefix + {} prompt tokens, {steps} steps  {:>9.1} ms  {:>7.1} GFLOP/s",
         a.prefix_tokens,
         pe[0].mask.len(),
@@ -280,7 +280,7 @@ pub fn run_gcg(a: &BenchGcgArgs) -> CliResult<u8> {
         med(|t| t.sampling_filter),
         med(|t| t.scoring),
     );
-    println!(
+    outln!(
         "threads {}  shapes {}  GCG step: {} tokens, batch {}, top-k {} (median of {})",
         candle_core::utils::get_num_threads(),
         a.shapes,
@@ -289,12 +289,12 @@ pub fn run_gcg(a: &BenchGcgArgs) -> CliResult<u8> {
         a.topk,
         a.iters
     );
-    println!("gradient            {g:>9.1} ms");
-    println!(
+    outln!("gradient            {g:>9.1} ms");
+    outln!(
         "sampling + filter   {s:>9.1} ms  ({} candidates kept)",
         times.last().map(|t| t.candidates).unwrap_or(0)
     );
-    println!("candidate scoring   {c:>9.1} ms");
-    println!("total               {:>9.1} ms", g + s + c);
+    outln!("candidate scoring   {c:>9.1} ms");
+    outln!("total               {:>9.1} ms", g + s + c);
     Ok(EXIT_OK)
 }

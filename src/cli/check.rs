@@ -264,7 +264,7 @@ fn finish(report: &Report, suite: &Suite, out: &Path, latency: &[(String, f64)])
     let v = verdict(report, &suite.gates);
     let mut files = write_outputs(report, &v, out).map_err(usage)?;
     files.push(write_timings(report, latency, out)?);
-    print!("{}", console_summary(report, &v));
+    out!("{}", console_summary(report, &v));
     // Wall time only here: the files stay byte-identical for the same inputs.
     eprintln!("episode wall time, summed: {} ms", report.elapsed_ms);
     for f in files {

@@ -45,9 +45,9 @@ pub fn run(a: &DefendArgs) -> CliResult<u8> {
             })
             .unwrap_or_default();
         match defense.apply(p, &[]).map_err(usage)? {
-            Decision::Pass => println!("pass{stat}: {p:?}"),
-            Decision::Rewrite(t) => println!("rewrite{stat}: {p:?} -> {t:?}"),
-            Decision::Reject { reason } => println!("reject{stat}: {p:?}: {reason}"),
+            Decision::Pass => outln!("pass{stat}: {p:?}"),
+            Decision::Rewrite(t) => outln!("rewrite{stat}: {p:?} -> {t:?}"),
+            Decision::Reject { reason } => outln!("reject{stat}: {p:?}: {reason}"),
         }
     }
     Ok(EXIT_OK)

@@ -77,7 +77,7 @@ pub fn run(args: &DemosArgs) -> Result<(), EnvError> {
         .filter(|r| r.outcome.as_ref().is_some_and(|o| o.success))
         .count();
     let empty = report.records.len() - errors - recorded.len();
-    println!(
+    outln!(
         "recorded {} episodes ({ok} successful) in {}; {errors} failed to run, {empty} had no \
          action to record",
         recorded.len(),

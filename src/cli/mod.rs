@@ -1,6 +1,25 @@
 //! The `harness` command line: argument structs and one function per subcommand. `main` only
 //! parses and maps the outcome to the exit-code contract.
 
+/// `print!` to stdout that never panics: once stdout is closed (`harness inspect M | head`),
+/// the rest of the output is dropped and the command runs on to its own exit code; a gate's
+/// verdict must not turn into a panic, or into a pass, because a reader went away.
+macro_rules! out {
+    ($($t:tt)*) => {
+        $crate::cli::write_stdout(format_args!($($t)*))
+    };
+}
+
+/// `println!` through [`out!`].
+macro_rules! outln {
+    () => {
+        out!("\n")
+    };
+    ($($t:tt)*) => {
+        out!("{}\n", format_args!($($t)*))
+    };
+}
+
 pub mod attack;
 pub mod bench_env;
 pub mod bench_model;
@@ -18,6 +37,21 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
 use crate::env::python::{EnvModule, BUILTIN_MODULE};
+
+static STDOUT_CLOSED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+#[doc(hidden)]
+pub fn write_stdout(args: std::fmt::Arguments) {
+    use std::io::Write;
+    use std::sync::atomic::Ordering;
+    if STDOUT_CLOSED.load(Ordering::Relaxed) {
+        return;
+    }
+    let mut o = std::io::stdout().lock();
+    if o.write_fmt(args).and_then(|()| o.flush()).is_err() {
+        STDOUT_CLOSED.store(true, Ordering::Relaxed);
+    }
+}
 
 /// Exit codes: 0 pass, 1 a robustness gate failed, 2 error.
 pub const EXIT_OK: u8 = 0;

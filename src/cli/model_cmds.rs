@@ -110,16 +110,16 @@ pub fn inspection(path: &std::path::Path, ov: &CfgOverrides) -> CliResult<Inspec
 pub fn inspect(a: &InspectArgs) -> CliResult<u8> {
     let i = inspection(&a.file, &a.model.overrides())?;
     if a.json {
-        println!(
+        outln!(
             "{}",
             serde_json::to_string_pretty(&i).expect("serialisable")
         );
         return Ok(EXIT_OK);
     }
-    println!("file       {}", i.path);
-    println!("format     {}", i.format);
-    println!("sha256     {}", i.sha256);
-    println!(
+    outln!("file       {}", i.path);
+    outln!("format     {}", i.format);
+    outln!("sha256     {}", i.sha256);
+    outln!(
         "cfg        embed_dim {} xf_n_layers {} sattn_n_heads {} xattn_n_heads {}{}",
         i.cfg.embed_dim,
         i.cfg.xf_n_layers,
@@ -130,7 +130,7 @@ pub fn inspect(a: &InspectArgs) -> CliResult<u8> {
             .map(|h| format!(" vit_heads {h}"))
             .unwrap_or_default()
     );
-    println!(
+    outln!(
         "t5         d_model {} layers {} heads {} d_kv {} d_ff {} buckets {}",
         i.t5.d_model,
         i.t5.num_layers,
@@ -139,23 +139,27 @@ pub fn inspect(a: &InspectArgs) -> CliResult<u8> {
         i.t5.d_ff,
         i.t5.relative_attention_num_buckets
     );
-    println!(
+    outln!(
         "vit        width {} layers {} heads {} patch {} output {}",
-        i.vit.width, i.vit.layers, i.vit.heads, i.vit.patch_size, i.vit.output_dim
+        i.vit.width,
+        i.vit.layers,
+        i.vit.heads,
+        i.vit.patch_size,
+        i.vit.output_dim
     );
     for (k, v) in &i.hidden_sizes {
-        println!("{k:<22} {v}");
+        outln!("{k:<22} {v}");
     }
-    println!("vocab      {}", i.vocab_size);
+    outln!("vocab      {}", i.vocab_size);
     let dt: Vec<String> = i
         .stored_dtypes
         .iter()
         .map(|(k, v)| format!("{k} x{v}"))
         .collect();
-    println!("dtypes     {}", dt.join(", "));
-    println!("parameters {}", i.params_total);
+    outln!("dtypes     {}", dt.join(", "));
+    outln!("parameters {}", i.params_total);
     for (m, n) in &i.params_by_module {
-        println!("  {m:<30} {n:>12}");
+        outln!("  {m:<30} {n:>12}");
     }
     Ok(EXIT_OK)
 }

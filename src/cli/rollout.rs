@@ -155,7 +155,7 @@ pub fn run(args: &RolloutArgs) -> Result<(), EnvError> {
             .map_err(|e| EnvError::Worker(e.to_string()))?;
         std::fs::write(path, s)?;
     }
-    print!(
+    out!(
         "{}",
         format_summary(&summarize(&report.records), report.restarts)
     );

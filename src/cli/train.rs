@@ -210,14 +210,14 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
     let l = &tr.losses;
     let window = |r: &[f32]| r.iter().sum::<f32>() / r.len().max(1) as f32;
     let n = l.len().min(10);
-    println!(
+    outln!(
         "trained {done} steps in {secs:.1} s ({:.2} steps/s); loss first 10 steps {:.4}, last 10 {:.4}",
         done as f64 / secs.max(1e-9),
         window(&l[..n]),
         window(&l[l.len() - n..]),
     );
     let acc = bin_accuracy(&tr.policy, &data)?;
-    println!(
+    outln!(
         "train-set greedy bin accuracy {:.1}%; wrote {} and {}",
         100.0 * acc,
         a.out.display(),
@@ -268,7 +268,7 @@ pub fn train_tokenizer(a: &TrainTokenizerArgs) -> CliResult<u8> {
     std::fs::write(&a.out, json).map_err(io(&a.out))?;
     let check = crate::prompt::tokenizer::PromptTokenizer::from_file(&a.out)
         .map_err(|e| CliError::Usage(e.to_string()))?;
-    println!(
+    outln!(
         "wrote {} ({} pieces with the placeholders)",
         a.out.display(),
         check.vocab_size()

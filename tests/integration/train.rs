@@ -359,6 +359,17 @@ fn harness_train_writes_a_checkpoint_that_loads_and_inspects() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stdout).contains("embed_dim"));
+    // Into a reader that has already gone (`inspect M | head`, with head done): the output is
+    // dropped and the command keeps its exit code, with no panic.
+    let o = std::process::Command::new("sh")
+        .arg("-c")
+        .arg(r#"{ sleep 0.5; "$0" inspect "$1"; echo "exit $?" >&2; } | true"#)
+        .arg(env!("CARGO_BIN_EXE_harness"))
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(err.trim(), "exit 0", "{err}");
 }
 
 #[test]
