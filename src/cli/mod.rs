@@ -40,8 +40,8 @@ use crate::env::python::{EnvModule, BUILTIN_MODULE};
 
 static STDOUT_CLOSED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
-#[doc(hidden)]
-pub fn write_stdout(args: std::fmt::Arguments) {
+/// What [`out!`] calls: writes and flushes, and after the first error writes nothing more.
+pub(crate) fn write_stdout(args: std::fmt::Arguments) {
     use std::io::Write;
     use std::sync::atomic::Ordering;
     if STDOUT_CLOSED.load(Ordering::Relaxed) {

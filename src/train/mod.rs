@@ -145,12 +145,12 @@ pub fn load_demo_files(
     files.sort();
     // A file listed twice (to weight its task) is read once; the files are decoded on every
     // core, and the samples come out in name order as before.
-    let mut unique = files.clone();
-    unique.dedup();
-    let loaded = per_core(&unique, |chunk| {
+    let runs: Vec<&[PathBuf]> = files.chunk_by(|a, b| a == b).collect();
+    let loaded = per_core(&runs, |chunk| {
         chunk
             .iter()
-            .map(|f| {
+            .map(|run| {
+                let f = &run[0];
                 let d = Demo::load(f)?;
                 if successful_only && !d.meta.success && d.meta.targets.is_none() {
                     return Ok(None);
@@ -163,18 +163,14 @@ pub fn load_demo_files(
             })
             .collect::<Result<Vec<Option<Sample>>>>()
     });
-    let mut by_file = Vec::with_capacity(unique.len());
+    let mut by_run = Vec::with_capacity(runs.len());
     for chunk in loaded {
-        by_file.extend(chunk?);
+        by_run.extend(chunk?);
     }
     let mut out = Vec::with_capacity(files.len());
-    let mut u = 0;
-    for (i, f) in files.iter().enumerate() {
-        if i > 0 && *f != files[i - 1] {
-            u += 1;
-        }
-        if let Some(s) = &by_file[u] {
-            out.push(s.clone());
+    for (run, sample) in runs.iter().zip(by_run) {
+        if let Some(s) = sample {
+            out.extend(std::iter::repeat_n(s, run.len()));
         }
     }
     Ok(out)
