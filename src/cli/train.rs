@@ -118,7 +118,7 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
     let init = match &a.init {
         Some(p) => {
             let ck = crate::model::checkpoint::load(p)?;
-            Some((crate::model::checkpoint::sha256_file(p)?, ck.weights))
+            Some((crate::model::checkpoint::sha256_file(p)?, ck))
         }
         None => None,
     };
@@ -156,8 +156,8 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
         let t = Trainer::resume(&state, &config)?;
         eprintln!("resuming from {} at step {}", state.display(), t.step);
         t
-    } else if let Some((_, w)) = &init {
-        Trainer::from_init(config, w)?
+    } else if let Some((_, ck)) = &init {
+        Trainer::from_init(config, ck)?
     } else {
         Trainer::new(config)?
     };

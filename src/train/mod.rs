@@ -6,10 +6,11 @@
 //! uninterrupted one.
 
 pub mod adamw;
+mod grow;
 
 use crate::attack::demo::Demo;
 use crate::model::action_embd::ACTION_HEADS;
-use crate::model::checkpoint::{save_safetensors, write_safetensors};
+use crate::model::checkpoint::{save_safetensors, write_safetensors, Checkpoint};
 use crate::model::nn::log_softmax_last;
 use crate::model::random::{init_weights, PolicySizes};
 use crate::model::weights::is_buffer_key;
@@ -19,6 +20,7 @@ use crate::prompt::{Objects, Prompt};
 use adamw::{AdamW, AdamWParams};
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, IndexOp, Tensor, Var};
+use grow::{grow_vit, vit_grows, widen, WIDENABLE};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -399,22 +401,34 @@ impl Trainer {
 
     /// A policy whose weights start from `init` with a fresh optimiser and schedule: a later
     /// training stage. Every tensor of `config.sizes` must be in `init`, and nothing else may
-    /// be. Shapes must match, except that the bbox MLPs and the action decoder may be wider in
-    /// `config.sizes` than in `init`: they are widened without changing what the policy
-    /// computes (see [`widen`]).
-    pub fn from_init(config: TrainConfig, init: &Weights) -> Result<Self> {
-        // The new units' starting values; made even when nothing is widened (one pass of the
+    /// be. Shapes must match, except that the policy may grow without changing what it
+    /// computes: the bbox MLPs and the action decoder may be wider in `config.sizes` than in
+    /// `init` (see [`widen`]), and the ViT wider by a whole factor and deeper (see
+    /// [`grow_vit`]).
+    pub fn from_init(config: TrainConfig, init: &Checkpoint) -> Result<Self> {
+        let (init_cfg, init) = (&init.cfg, &init.weights);
+        // The new units' starting values; made even when nothing grows (one pass of the
         // init, small next to loading the demos).
         let fresh = init_weights(&config.sizes, config.seed)?;
+        let mut vit = if vit_grows(init, &config.sizes)? {
+            grow_vit(init, init_cfg, &config.sizes, &fresh, config.seed)?
+        } else {
+            BTreeMap::new()
+        };
         let mut tensors = BTreeMap::new();
         for (k, shape, dtype) in config.sizes.keys() {
-            let old = init.any(&k)?;
-            let t = if old.dims() == shape.as_slice() {
-                old
-            } else if WIDENABLE.iter().any(|p| k.starts_with(p)) {
-                widen(&k, &old, &fresh.get(&k, &shape)?)?
-            } else {
-                init.get(&k, &shape)?
+            let t = match vit.remove(&k) {
+                Some(t) => t,
+                None => {
+                    let old = init.any(&k)?;
+                    if old.dims() == shape.as_slice() {
+                        old
+                    } else if WIDENABLE.iter().any(|p| k.starts_with(p)) {
+                        widen(&k, &old, &fresh.get(&k, &shape)?)?
+                    } else {
+                        init.get(&k, &shape)?
+                    }
+                }
             };
             let t = t.to_dtype(if dtype == "int64" {
                 DType::I64
@@ -610,52 +624,6 @@ impl Trainer {
             Some((&all, meta.step)),
         )
     }
-}
-
-/// Key prefixes whose shapes depend only on the bbox MLP and action decoder widths.
-const WIDENABLE: [&str; 3] = [
-    "obj_encoder.bbox_mlp.",
-    "obj_encoder.pre_transformer_layer.",
-    "action_decoder.",
-];
-
-/// `old` (a weight `[out, in]` or a bias `[out]`) grown to the shape of `fresh`, a freshly
-/// initialised tensor of the wider policy: `old` fills the leading block, the new inputs of
-/// the old outputs get zero weights, and the new outputs keep their fresh initialisation.
-/// Each old unit then sees only old units, so it computes what it did, and the new units reach
-/// the outputs only through zero weights: the widened policy computes the same actions (up to
-/// the rounding of longer sums) while every new weight gets a gradient. The leading-block rule
-/// is right for `pre_transformer_layer` because its input is `[vit, bbox]` and only the bbox
-/// part grows.
-pub fn widen(key: &str, old: &Tensor, fresh: &Tensor) -> Result<Tensor> {
-    let (od, nd) = (old.dims(), fresh.dims());
-    if od.len() != nd.len() || od.iter().zip(nd).any(|(o, n)| o > n) {
-        return Err(ModelError::WrongShape {
-            key: key.to_string(),
-            expected: format!("{nd:?} or a narrower shape to widen"),
-            found: od.to_vec(),
-        });
-    }
-    let (rows, cols) = match *od {
-        [r] => (r, 1),
-        [r, c] => (r, c),
-        _ => {
-            return Err(ModelError::WrongShape {
-                key: key.to_string(),
-                expected: "1 or 2 dims".into(),
-                found: od.to_vec(),
-            })
-        }
-    };
-    let ncols = if nd.len() == 2 { nd[1] } else { 1 };
-    let o = old.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-    let mut v = fresh.flatten_all()?.to_vec1::<f32>()?;
-    for r in 0..rows {
-        let row = &mut v[r * ncols..(r + 1) * ncols];
-        row[..cols].copy_from_slice(&o[r * cols..(r + 1) * cols]);
-        row[cols..].fill(0.0);
-    }
-    Ok(Tensor::from_vec(v, nd, fresh.device())?)
 }
 
 /// Greedy accuracy per step over `data`: the fraction of (step, dim) bins predicted exactly.

@@ -147,7 +147,7 @@ fn a_second_stage_starts_from_the_first_stages_weights() {
     let data = samples();
     let (first, ck) = first_stage(dir.path(), &data);
     // Another seed: the weights must come from the file, not from a fresh initialisation.
-    let stage2 = Trainer::from_init(config(4), &ck.weights).unwrap();
+    let stage2 = Trainer::from_init(config(4), &ck).unwrap();
     assert_eq!(stage2.step, 0);
     assert_eq!(stage2.eval_loss(&data).unwrap(), first);
     let fresh = Trainer::new(config(4)).unwrap().eval_loss(&data).unwrap();
@@ -156,9 +156,7 @@ fn a_second_stage_starts_from_the_first_stages_weights() {
     // A checkpoint of other sizes is refused with the tensor named.
     let mut other = config(4);
     other.sizes.embed_dim *= 2;
-    let err = Trainer::from_init(other, &ck.weights)
-        .err()
-        .expect("sizes differ");
+    let err = Trainer::from_init(other, &ck).err().expect("sizes differ");
     assert!(err.to_string().contains("shape"), "{err}");
 }
 
@@ -172,7 +170,7 @@ fn a_later_stage_widens_the_bbox_mlps_and_action_decoder_without_changing_the_ou
     let (bh, ah) = (cfg.sizes.bbox_hidden, cfg.sizes.action_hidden);
     cfg.sizes.bbox_hidden = 2 * bh;
     cfg.sizes.action_hidden = 3 * ah;
-    let mut wide = Trainer::from_init(cfg.clone(), &ck.weights).unwrap();
+    let mut wide = Trainer::from_init(cfg.clone(), &ck).unwrap();
     let loss = wide.eval_loss(&data).unwrap();
     assert!(
         (loss - narrow).abs() <= 1e-5 * narrow,
@@ -205,10 +203,91 @@ fn a_later_stage_widens_the_bbox_mlps_and_action_decoder_without_changing_the_ou
     // Narrowing is refused with the tensor named.
     let mut cfg = config(4);
     cfg.sizes.bbox_hidden = bh / 2;
-    let err = Trainer::from_init(cfg, &ck.weights)
-        .err()
-        .expect("narrower");
+    let err = Trainer::from_init(cfg, &ck).err().expect("narrower");
     assert!(err.to_string().contains("bbox_mlp"), "{err}");
+}
+
+#[test]
+fn a_later_stage_grows_the_vit_wider_and_deeper_without_changing_what_it_computes() {
+    use candle_core::{DType, Device, Tensor};
+    let dir = tempfile::tempdir().unwrap();
+    let data = samples();
+    let (small, ck) = first_stage(dir.path(), &data);
+    let old = Trainer::from_init(config(4), &ck).unwrap();
+
+    let mut cfg = config(4);
+    let (w, layers) = (cfg.sizes.vit_width, cfg.sizes.vit_layers);
+    cfg.sizes.vit_width = 2 * w;
+    cfg.sizes.vit_layers = layers + 1;
+    let mut grown = Trainer::from_init(cfg.clone(), &ck).unwrap();
+    let loss = grown.eval_loss(&data).unwrap();
+    assert!(
+        (loss - small).abs() <= 1e-5 * small,
+        "growing changed the loss: {small} -> {loss}"
+    );
+    // The crop features themselves, on crops of every byte value.
+    let crops: Vec<u8> = (0..4 * 3 * 32 * 32).map(|i| (i * 37 % 256) as u8).collect();
+    let crops = Tensor::from_vec(crops, (4, 3, 32, 32), &Device::Cpu).unwrap();
+    let feats = |t: &Trainer| {
+        let f = t.policy.obj_encoder.vit.forward(&crops).unwrap();
+        f.flatten_all()
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    let (a, b) = (feats(&old), feats(&grown));
+    let scale = a.iter().fold(0f32, |m, x| m.max(x.abs()));
+    let diff = a
+        .iter()
+        .zip(&b)
+        .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+    assert!(
+        diff <= 1e-5 * scale,
+        "features moved by {diff} (of {scale})"
+    );
+
+    // The new block starts as the identity, and it and the copies train apart.
+    let vit = "obj_encoder.cropped_img_encoder.vit";
+    let max_abs = |t: &Tensor| {
+        t.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let new_proj = format!("{vit}.blocks.{layers}.mlp.c_proj.weight");
+    assert_eq!(max_abs(&grown.weights().tensors()[&new_proj]), 0.0);
+    let copies_apart = |t: &Trainer| {
+        let c = t.weights().tensors()[&format!("{vit}.conv1.weight")].clone();
+        let d = (c.narrow(0, 0, w).unwrap() - c.narrow(0, w, w).unwrap()).unwrap();
+        max_abs(&d)
+    };
+    assert_eq!(copies_apart(&grown), 0.0, "the stream is copied");
+    for _ in 0..3 {
+        grown.train_step(&data).unwrap();
+    }
+    assert!(max_abs(&grown.weights().tensors()[&new_proj]) > 0.0);
+    assert!(copies_apart(&grown) > 0.0, "the copies stay copies");
+    assert!(grown.eval_loss(&data).unwrap() < small);
+
+    // A width that is not a multiple, fewer layers or another head count are refused.
+    for (width, layers, heads) in [
+        (w + w / 2, layers, cfg.sizes.vit_heads),
+        (2 * w, 0, cfg.sizes.vit_heads),
+        (2 * w, layers, 2 * cfg.sizes.vit_heads),
+    ] {
+        let mut bad = config(4);
+        (
+            bad.sizes.vit_width,
+            bad.sizes.vit_layers,
+            bad.sizes.vit_heads,
+        ) = (width, layers, heads);
+        let err = Trainer::from_init(bad, &ck).err().expect("refused");
+        assert!(err.to_string().contains("conv1.weight"), "{err}");
+    }
 }
 
 #[test]
