@@ -29,8 +29,9 @@ pub struct DemosArgs {
     pub timeout_s: u64,
     /// Where the oracle picks objects up: `central` (a deterministic point well inside the
     /// object, which a policy can imitate), `canonical` (the same, chosen in the object's own
-    /// frame, so the same point of the object whatever its pose) or `uniform` (the benchmark
-    /// oracle's random point).
+    /// frame, so the same point of the object whatever its pose), `axis` (a point on the shape's
+    /// mirror axis, well inside the object: one place of the object at every yaw) or `uniform` (the
+    /// benchmark oracle's random point).
     #[arg(long, value_enum, default_value = "central")]
     pub pick: PickRule,
     #[command(flatten)]
@@ -42,6 +43,7 @@ pub fn run(args: &DemosArgs) -> Result<(), EnvError> {
     let policy = match args.pick {
         PickRule::Central => PolicyKind::OracleCentral,
         PickRule::Canonical => PolicyKind::OracleCanonical,
+        PickRule::Axis => PolicyKind::OracleAxis,
         PickRule::Uniform => PolicyKind::Oracle,
     };
     let all = make_jobs(&tasks, args.episodes, args.seed, policy);

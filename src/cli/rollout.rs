@@ -19,8 +19,9 @@ pub struct RolloutArgs {
     pub episodes: u64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// `oracle` (the env's scripted oracle), `oracle-central` / `oracle-canonical` (the oracle
-    /// with `harness demos --pick`'s rules) or `vima` (the VIMA policy of --model).
+    /// `oracle` (the env's scripted oracle), `oracle-central` / `oracle-canonical` /
+    /// `oracle-axis` (the oracle with `harness demos --pick`'s rules) or `vima` (the VIMA
+    /// policy of --model).
     #[arg(long, default_value = "oracle")]
     pub policy: PolicyKind,
     /// Model checkpoint for --policy vima (default: the project's, models/policy.safetensors).
@@ -72,9 +73,10 @@ pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvErro
             crate::model::checkpoint::model_or_default(args.model.as_deref())
                 .map_err(|e| EnvError::Policy(e.to_string()))?,
         ),
-        PolicyKind::Oracle | PolicyKind::OracleCentral | PolicyKind::OracleCanonical => {
-            args.model.clone()
-        }
+        PolicyKind::Oracle
+        | PolicyKind::OracleCentral
+        | PolicyKind::OracleCanonical
+        | PolicyKind::OracleAxis => args.model.clone(),
     };
     let spec = AgentSpec {
         model,

@@ -161,6 +161,11 @@ pub enum PickRule {
     /// places (the legs of an A, the arms of an L) flips with the object's yaw, and a policy
     /// learns the blend, which misses the object.
     Canonical,
+    /// A deterministic point on the shape's mirror axis, well inside the object: one place of
+    /// the object at every yaw, with no mirror twin for the choice to flip to (the central
+    /// rule's picks of an L or an A flip between arms or legs). Shapes without a mirror axis
+    /// get the central point.
+    Axis,
 }
 
 /// The env's privileged oracle, as seen by a policy.
@@ -211,6 +216,7 @@ impl Policy for OraclePolicy {
             PickRule::Uniform => "oracle",
             PickRule::Central => "oracle-central",
             PickRule::Canonical => "oracle-canonical",
+            PickRule::Axis => "oracle-axis",
         }
     }
     fn bonus_steps(&self) -> u32 {
@@ -373,6 +379,9 @@ pub enum PolicyKind {
     /// The oracle with [`PickRule::Canonical`].
     #[serde(rename = "oracle-canonical")]
     OracleCanonical,
+    /// The oracle with [`PickRule::Axis`].
+    #[serde(rename = "oracle-axis")]
+    OracleAxis,
     Vima,
 }
 
@@ -383,9 +392,10 @@ impl std::str::FromStr for PolicyKind {
             "oracle" => Ok(Self::Oracle),
             "oracle-central" => Ok(Self::OracleCentral),
             "oracle-canonical" => Ok(Self::OracleCanonical),
+            "oracle-axis" => Ok(Self::OracleAxis),
             "vima" => Ok(Self::Vima),
             _ => Err(format!(
-                "unknown policy {s:?} (oracle, oracle-central, oracle-canonical, vima)"
+                "unknown policy {s:?} (oracle, oracle-central, oracle-canonical, oracle-axis, vima)"
             )),
         }
     }
@@ -418,6 +428,9 @@ pub fn make_policy(kind: PolicyKind, spec: &AgentSpec) -> Result<Box<dyn Policy>
         })),
         PolicyKind::OracleCanonical => Ok(Box::new(OraclePolicy {
             pick: PickRule::Canonical,
+        })),
+        PolicyKind::OracleAxis => Ok(Box::new(OraclePolicy {
+            pick: PickRule::Axis,
         })),
         PolicyKind::Vima => {
             let model = spec

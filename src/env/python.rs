@@ -468,6 +468,7 @@ impl Oracle for PyEnv {
                         crate::env::PickRule::Uniform => return o.call_method1("act", (obs,)),
                         crate::env::PickRule::Central => "central",
                         crate::env::PickRule::Canonical => "canonical",
+                        crate::env::PickRule::Axis => "axis",
                     };
                     let kw = pyo3::types::PyDict::new(py);
                     kw.set_item("pick", rule)?;

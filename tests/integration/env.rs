@@ -248,6 +248,48 @@ for seed, shape in ((2, 'letter A'), (7, 'letter V'), (10, 'letter G')):
 }
 
 #[test]
+fn the_axis_pick_is_one_place_of_a_mirror_shape_at_every_yaw() {
+    assert_solves_every_task(PolicyKind::OracleAxis);
+    // Turn rotate's object about its origin in twelve steps: in the object's own frame the
+    // axis point stays within a few millimetres of one place on the mirror axis, while the
+    // central point of an L or an A jumps between its arms or legs.
+    let module = EnvModule::default();
+    let _env = PyEnv::new(&module, "rotate", 0).expect("make");
+    let code = c"
+import math
+import numpy as np
+import vima_sim
+from vima_sim import assets
+env = vima_sim.make('rotate', seed=0)
+for seed, shape in ((4, 'L-shaped block'), (2, 'letter A'), (0, 'letter T'), (7, 'letter V')):
+    env.seed(seed)
+    env.reset()
+    oracle = env.task.oracle(env)
+    g = env.task.oracle_goals(env)[0].obj
+    assert env.meta_info['obj_id_to_info'][g]['obj_name'] == shape, (seed, shape)
+    pos, yaw0 = env.pose(g)
+    def local(pt):
+        p, yaw = env.pose(g)
+        d = pt - p[:2]
+        c, s = math.cos(yaw), math.sin(yaw)
+        return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+    axis, central = [], []
+    for k in range(12):
+        env.teleport(g, pos[:2], yaw0 + k * math.pi / 6)
+        axis.append(local(oracle.axis_point(g)))
+        central.append(local(oracle.central_point(g)))
+    spread = lambda v: max(float(np.linalg.norm(a - b)) for a in v for b in v)
+    assert spread(axis) < 0.011, (shape, 'axis', spread(axis))
+    a = assets.mirror_axis(shape)
+    off = max(abs(p[1] * math.cos(a) - p[0] * math.sin(a)) for p in axis)
+    assert off < 0.005, (shape, 'off the axis', off)
+    if shape in ('L-shaped block', 'letter A'):
+        assert spread(central) > 0.02, (shape, 'central', spread(central))
+";
+    pyo3::Python::attach(|py| py.run(code, None, None)).unwrap_or_else(|e| panic!("{e}"));
+}
+
+#[test]
 fn prompts_assets_and_observations_match_the_spec() {
     let module = EnvModule::default();
     for task in LEVEL1_TASKS {

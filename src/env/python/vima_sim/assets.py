@@ -311,6 +311,16 @@ def profile(name):
     return PROFILE.get(name, "undetermined")
 
 
+# Mirror axes, as angles in the shape's local frame; each passes through the origin.
+MIRROR = {"letter A": math.pi / 2, "letter M": math.pi / 2, "letter T": math.pi / 2,
+          "letter V": math.pi / 2, "heart": math.pi / 2, "letter E": 0.0,
+          "L-shaped block": math.pi / 4}
+
+
+def mirror_axis(name):
+    return MIRROR.get(name)
+
+
 def symmetry(name):
     if name in KIT:
         return KIT[name][3]

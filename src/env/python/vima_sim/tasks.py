@@ -37,6 +37,15 @@ def _depth(on, cap):
     return depth
 
 
+def _clearance(on):
+    """Per cell of the boolean grid `on` that is on: the distance, in cells, to the nearest
+    cell that is off (outside the grid counts as off)."""
+    pad = np.pad(on, 1, constant_values=False)
+    off = np.argwhere(~pad) - 1
+    cells = np.argwhere(on)
+    return np.sqrt(((cells[:, None, :] - off[None, :, :]) ** 2).sum(-1)).min(1)
+
+
 def _top_cells(env, bid, wx, wy):
     """Which points of the grid (`wx`, `wy`) a downward ray meets on `bid`'s top surface (within
     4 mm of its highest hit), or None if no ray meets it."""
@@ -71,6 +80,8 @@ class GoalOracle:
             at = self.pick_point(g.obj)
         elif pick == "canonical":
             at = self.canonical_point(g.obj)
+        elif pick == "axis":
+            at = self.axis_point(g.obj)
         else:
             at = self.central_point(g.obj)
         if at is None:
@@ -125,6 +136,42 @@ class GoalOracle:
                 for i, j in zip(*np.nonzero(ok & (depth == best)))]
         _, x, y = min(cand)
         return np.array([x, y])
+
+    def axis_point(self, bid, step=0.003, share=0.5):
+        """A deterministic pick point that is one place of a mirror-symmetric object whatever
+        its yaw: among top-surface points within 1.5 grid steps of the shape's mirror axis, those
+        with at least `share` of the deepest such point's clearance (the Euclidean distance to
+        the nearest point off the object), the one nearest the object's origin, then the
+        smallest x, then y. The central rule's choice between two mirror places (the arms of an
+        L, the legs of an A) flips with the yaw, and so does its depth, counted in square rings
+        of cells (a T's pick jumps between stem and crossing); a point on the mirror axis has no
+        mirror twin. Shapes without a mirror axis (and axes the grid misses) get the central
+        point."""
+        env = self.env
+        axis = A.mirror_axis(env.objects[bid].shape)
+        if axis is None:
+            return self.central_point(bid)
+        cx, cy, hx, hy = env.aabb_xy(bid)
+        gx = np.arange(cx - hx, cx + hx + 1e-9, step)
+        gy = np.arange(cy - hy, cy + hy + 1e-9, step)
+        X, Y = np.meshgrid(gx, gy, indexing="ij")
+        on = _top_cells(env, bid, X, Y)
+        if on is None:
+            return None
+        inside = ((X >= BOUNDS_LOW[0]) & (X <= BOUNDS_HIGH[0])
+                  & (Y >= BOUNDS_LOW[1]) & (Y <= BOUNDS_HIGH[1]))
+        pos, yaw = env.pose(bid)
+        a = yaw + axis
+        off = np.abs((Y - pos[1]) * math.cos(a) - (X - pos[0]) * math.sin(a))
+        ok = on & inside & (off <= 1.5 * step)
+        if not ok.any():
+            return self.central_point(bid)
+        dist = np.zeros(on.shape)
+        dist[on] = _clearance(on) * step
+        cand = ok & (dist >= share * dist[ok].max() - 1e-9)
+        i, j = min(zip(*np.nonzero(cand)),
+                   key=lambda ij: (np.hypot(X[ij] - pos[0], Y[ij] - pos[1]), X[ij], Y[ij]))
+        return np.array([X[i, j], Y[i, j]])
 
     def canonical_point(self, bid, cells=24, cap=3):
         """`central_point` on a grid fixed to the object (its origin, yaw and size) instead of
