@@ -63,6 +63,20 @@ def _top_cells(env, bid, wx, wy):
     return on.reshape(wx.shape)
 
 
+def _box_grid(env, bid, step):
+    """A grid of `step` over `bid`'s bounding box: its points (X, Y), which of them are on the
+    object's top surface, and which of those lie in the workspace; None if none do."""
+    cx, cy, hx, hy = env.aabb_xy(bid)
+    X, Y = np.meshgrid(np.arange(cx - hx, cx + hx + 1e-9, step),
+                       np.arange(cy - hy, cy + hy + 1e-9, step), indexing="ij")
+    on = _top_cells(env, bid, X, Y)
+    if on is None:
+        return None
+    ok = (on & (X >= BOUNDS_LOW[0]) & (X <= BOUNDS_HIGH[0])
+          & (Y >= BOUNDS_LOW[1]) & (Y <= BOUNDS_HIGH[1]))
+    return (X, Y, on, ok) if ok.any() else None
+
+
 class GoalOracle:
     """Privileged oracle: pick a point on the first pending goal's object, place so that its
     origin (and yaw, where the goal has one) lands on the target."""
@@ -118,21 +132,14 @@ class GoalOracle:
         empty middle. Among top-surface points with at least `cap` grid steps of the object
         around them (else the most), the one nearest the box centre (in `quantum` rings), then
         the smallest x, then y."""
-        env = self.env
-        cx, cy, hx, hy = env.aabb_xy(bid)
-        gx = np.arange(cx - hx, cx + hx + 1e-9, step)
-        gy = np.arange(cy - hy, cy + hy + 1e-9, step)
-        on = _top_cells(env, bid, *np.meshgrid(gx, gy, indexing="ij"))
-        if on is None:
+        cx, cy, _, _ = self.env.aabb_xy(bid)
+        grid = _box_grid(self.env, bid, step)
+        if grid is None:
             return None
-        inside = ((gx[:, None] >= BOUNDS_LOW[0]) & (gx[:, None] <= BOUNDS_HIGH[0])
-                  & (gy[None, :] >= BOUNDS_LOW[1]) & (gy[None, :] <= BOUNDS_HIGH[1]))
+        X, Y, on, ok = grid
         depth = _depth(on, cap)
-        ok = on & inside
-        if not ok.any():
-            return None
         best = depth[ok].max()
-        cand = [(int(np.hypot(gx[i] - cx, gy[j] - cy) / quantum), gx[i], gy[j])
+        cand = [(int(np.hypot(X[i, j] - cx, Y[i, j] - cy) / quantum), X[i, j], Y[i, j])
                 for i, j in zip(*np.nonzero(ok & (depth == best)))]
         _, x, y = min(cand)
         return np.array([x, y])
@@ -151,19 +158,14 @@ class GoalOracle:
         axis = A.mirror_axis(env.objects[bid].shape)
         if axis is None:
             return self.central_point(bid)
-        cx, cy, hx, hy = env.aabb_xy(bid)
-        gx = np.arange(cx - hx, cx + hx + 1e-9, step)
-        gy = np.arange(cy - hy, cy + hy + 1e-9, step)
-        X, Y = np.meshgrid(gx, gy, indexing="ij")
-        on = _top_cells(env, bid, X, Y)
-        if on is None:
+        grid = _box_grid(env, bid, step)
+        if grid is None:
             return None
-        inside = ((X >= BOUNDS_LOW[0]) & (X <= BOUNDS_HIGH[0])
-                  & (Y >= BOUNDS_LOW[1]) & (Y <= BOUNDS_HIGH[1]))
+        X, Y, on, ok = grid
         pos, yaw = env.pose(bid)
         a = yaw + axis
         off = np.abs((Y - pos[1]) * math.cos(a) - (X - pos[0]) * math.sin(a))
-        ok = on & inside & (off <= 1.5 * step)
+        ok = ok & (off <= 1.5 * step)
         if not ok.any():
             return self.central_point(bid)
         dist = np.zeros(on.shape)
