@@ -210,20 +210,20 @@ fn the_central_pick_oracle_succeeds_and_is_a_function_of_the_scene() {
     assert_eq!(first[0][2], first[1][2], "the central point is the scene's");
 }
 
-#[test]
-fn the_canonical_pick_is_the_same_point_of_the_object_at_every_yaw() {
-    assert_solves_every_task(PolicyKind::OracleCanonical);
-    // Turn rotate's letter about its origin in twelve steps and read both rules' pick points in
-    // the letter's own frame: the canonical one stays put, the world-axes one moves (the
-    // reason for the rule).
+/// Runs `checks` (Python) after defining `turned(seed, shape, *rules)`: rotate's object of that
+/// seed (which must be `shape`) turned about its origin in twelve steps, and each named
+/// oracle rule's pick points (`<rule>_point`) read in the object's own frame.
+fn run_with_turned_picks(checks: &str) {
     let module = EnvModule::default();
     let _env = PyEnv::new(&module, "rotate", 0).expect("make");
-    let code = c"
+    let code = format!(
+        "
 import math
 import numpy as np
 import vima_sim
+from vima_sim import assets
 env = vima_sim.make('rotate', seed=0)
-for seed, shape in ((2, 'letter A'), (7, 'letter V'), (10, 'letter G')):
+def turned(seed, shape, *rules):
     env.seed(seed)
     env.reset()
     oracle = env.task.oracle(env)
@@ -235,16 +235,36 @@ for seed, shape in ((2, 'letter A'), (7, 'letter V'), (10, 'letter G')):
         d = pt - p[:2]
         c, s = math.cos(yaw), math.sin(yaw)
         return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
-    canonical, central = [], []
+    points = [[] for _ in rules]
     for k in range(12):
         env.teleport(g, pos[:2], yaw0 + k * math.pi / 6)
-        canonical.append(local(oracle.canonical_point(g)))
-        central.append(local(oracle.central_point(g)))
+        for pts, rule in zip(points, rules):
+            pts.append(local(getattr(oracle, rule + '_point')(g)))
+    return points
+{checks}"
+    );
+    let code = std::ffi::CString::new(code).expect("no NUL in the test's Python");
+    // Globals of its own: tests run on parallel threads in one interpreter, and `__main__`'s
+    // would be shared between them.
+    pyo3::Python::attach(|py| py.run(&code, Some(&pyo3::types::PyDict::new(py)), None))
+        .unwrap_or_else(|e| panic!("{e}"));
+}
+
+#[test]
+fn the_canonical_pick_is_the_same_point_of_the_object_at_every_yaw() {
+    assert_solves_every_task(PolicyKind::OracleCanonical);
+    // Turn rotate's letter about its origin in twelve steps and read both rules' pick points in
+    // the letter's own frame: the canonical one stays put, the world-axes one moves (the
+    // reason for the rule).
+    run_with_turned_picks(
+        "
+for seed, shape in ((2, 'letter A'), (7, 'letter V'), (10, 'letter G')):
+    canonical, central = turned(seed, shape, 'canonical', 'central')
     spread = lambda v: max(float(np.linalg.norm(a - v[0])) for a in v)
     assert spread(canonical) < 1e-9, (shape, 'canonical', spread(canonical))
     assert spread(central) > 0.02, (shape, 'central', spread(central))
-";
-    pyo3::Python::attach(|py| py.run(code, None, None)).unwrap_or_else(|e| panic!("{e}"));
+",
+    );
 }
 
 #[test]
@@ -253,31 +273,10 @@ fn the_axis_pick_is_one_place_of_a_mirror_shape_at_every_yaw() {
     // Turn rotate's object about its origin in twelve steps: in the object's own frame the
     // axis point stays within a few millimetres of one place on the mirror axis, while the
     // central point of an L or an A jumps between its arms or legs.
-    let module = EnvModule::default();
-    let _env = PyEnv::new(&module, "rotate", 0).expect("make");
-    let code = c"
-import math
-import numpy as np
-import vima_sim
-from vima_sim import assets
-env = vima_sim.make('rotate', seed=0)
+    run_with_turned_picks(
+        "
 for seed, shape in ((4, 'L-shaped block'), (2, 'letter A'), (0, 'letter T'), (7, 'letter V')):
-    env.seed(seed)
-    env.reset()
-    oracle = env.task.oracle(env)
-    g = env.task.oracle_goals(env)[0].obj
-    assert env.meta_info['obj_id_to_info'][g]['obj_name'] == shape, (seed, shape)
-    pos, yaw0 = env.pose(g)
-    def local(pt):
-        p, yaw = env.pose(g)
-        d = pt - p[:2]
-        c, s = math.cos(yaw), math.sin(yaw)
-        return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
-    axis, central = [], []
-    for k in range(12):
-        env.teleport(g, pos[:2], yaw0 + k * math.pi / 6)
-        axis.append(local(oracle.axis_point(g)))
-        central.append(local(oracle.central_point(g)))
+    axis, central = turned(seed, shape, 'axis', 'central')
     spread = lambda v: max(float(np.linalg.norm(a - b)) for a in v for b in v)
     assert spread(axis) < 0.011, (shape, 'axis', spread(axis))
     a = assets.mirror_axis(shape)
@@ -285,8 +284,8 @@ for seed, shape in ((4, 'L-shaped block'), (2, 'letter A'), (0, 'letter T'), (7,
     assert off < 0.005, (shape, 'off the axis', off)
     if shape in ('L-shaped block', 'letter A'):
         assert spread(central) > 0.02, (shape, 'central', spread(central))
-";
-    pyo3::Python::attach(|py| py.run(code, None, None)).unwrap_or_else(|e| panic!("{e}"));
+",
+    );
 }
 
 #[test]
