@@ -11,7 +11,7 @@ use crate::prompt::tokenizer::{fixture_training_text, train_unigram, TokenizerAr
 use crate::train::adamw::AdamWParams;
 use crate::train::{bin_accuracy, load_demo_files, TrainConfig, Trainer};
 
-#[derive(Debug, Clone, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
 pub enum SizePreset {
     /// About 2M parameters (embed 128, 2 layers).
     Small,
@@ -72,16 +72,18 @@ pub struct TrainArgs {
     /// Save the checkpoint and the training state every N steps (and at the end).
     #[arg(long, default_value_t = 100)]
     pub save_every: u64,
-    /// Size preset; `--sizes` overrides it.
-    #[arg(long, value_enum, default_value = "small")]
-    pub size: SizePreset,
+    /// Size preset (default: small, or with `--init` the checkpoint's own sizes); `--sizes`
+    /// overrides it.
+    #[arg(long, value_enum)]
+    pub size: Option<SizePreset>,
     /// JSON file with every hidden size (`PolicySizes`; `vocab` is taken from the tokenizer).
     #[arg(long)]
     pub sizes: Option<PathBuf>,
     /// Start from this checkpoint's weights with a fresh optimiser and schedule, instead of a
-    /// random initialisation: a later stage after a finished run. Sizes must match, except
-    /// that `bbox_hidden` and `action_hidden` may be larger: those layers are widened without
-    /// changing the policy's outputs.
+    /// random initialisation: a later stage after a finished run. Without `--size` or
+    /// `--sizes` the policy keeps the checkpoint's sizes; given ones must match them, except
+    /// that `bbox_hidden` and `action_hidden` may be larger and the ViT wider and deeper: those
+    /// grow without changing the policy's outputs.
     #[arg(long, value_name = "CHECKPOINT")]
     pub init: Option<PathBuf>,
     /// Train on failed episodes too.
@@ -103,18 +105,6 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
     let usage = |e: String| CliError::Usage(e);
     let tok = a.tokenizer.load().map_err(|e| usage(e.to_string()))?;
     let vocab = tok.vocab_size();
-    let mut sizes = match &a.sizes {
-        Some(p) => {
-            let s = std::fs::read_to_string(p).map_err(io(p))?;
-            serde_json::from_str::<PolicySizes>(&s)
-                .map_err(|e| usage(format!("{}: {e}", p.display())))?
-        }
-        None => match a.size {
-            SizePreset::Small => PolicySizes::small(vocab),
-            SizePreset::Tiny => PolicySizes::tiny(vocab),
-        },
-    };
-    sizes.vocab = vocab;
     let init = match &a.init {
         Some(p) => {
             let ck = crate::model::checkpoint::load(p)?;
@@ -122,6 +112,17 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
         }
         None => None,
     };
+    let mut sizes = match (&a.sizes, a.size, &init) {
+        (Some(p), _, _) => {
+            let s = std::fs::read_to_string(p).map_err(io(p))?;
+            serde_json::from_str::<PolicySizes>(&s)
+                .map_err(|e| usage(format!("{}: {e}", p.display())))?
+        }
+        (None, Some(SizePreset::Tiny), _) => PolicySizes::tiny(vocab),
+        (None, Some(SizePreset::Small), _) | (None, None, None) => PolicySizes::small(vocab),
+        (None, None, Some((_, ck))) => PolicySizes::of_weights(&ck.cfg, &ck.weights)?,
+    };
+    sizes.vocab = vocab;
     let config = TrainConfig {
         sizes,
         adamw: AdamWParams {

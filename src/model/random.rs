@@ -344,6 +344,49 @@ impl PolicySizes {
         k
     }
 
+    /// The sizes of a policy's weights (as [`PolicySizes::keys`] lays them out): what a later
+    /// training stage starts from when it is given no sizes of its own.
+    pub fn of_weights(cfg: &Cfg, w: &Weights) -> Result<Self> {
+        let v = "obj_encoder.cropped_img_encoder.vit";
+        let t = "t5_prompt_encoder.t5.encoder.block";
+        let dim = |key: &str, i: usize| -> Result<usize> {
+            let d = w.dims(key)?;
+            d.get(i).copied().ok_or_else(|| ModelError::WrongShape {
+                key: key.to_string(),
+                expected: format!("at least {} dims", i + 1),
+                found: d,
+            })
+        };
+        let vit_width = dim(&format!("{v}.conv1.weight"), 0)?;
+        let t5_heads = dim(
+            &format!("{t}.0.layer.0.SelfAttention.relative_attention_bias.weight"),
+            1,
+        )?;
+        Ok(Self {
+            embed_dim: cfg.embed_dim,
+            xf_n_layers: cfg.xf_n_layers,
+            sattn_n_heads: cfg.sattn_n_heads,
+            xattn_n_heads: cfg.xattn_n_heads,
+            xf_ff: dim("xattn_gpt.h.0.mlp.c_fc.weight", 1)?,
+            vit_width,
+            vit_layers: w.count_indexed(&format!("{v}.blocks."), ".attn.in_proj_weight"),
+            vit_heads: cfg.vit_heads_for(vit_width)?,
+            vit_output: dim(&format!("{v}.projection"), 1)?,
+            bbox_hidden: dim("obj_encoder.bbox_mlp.front.0.weight", 0)?,
+            t5_d_model: dim("prompt_embedding._embed_layer.weight", 1)?,
+            t5_layers: w.count_indexed(&format!("{t}."), ".layer.0.SelfAttention.q.weight"),
+            t5_heads,
+            t5_d_kv: dim(&format!("{t}.0.layer.0.SelfAttention.q.weight"), 0)? / t5_heads.max(1),
+            t5_d_ff: dim(&format!("{t}.0.layer.1.DenseReluDense.wi.weight"), 0)?,
+            vocab: dim("prompt_embedding._embed_layer.weight", 0)?,
+            action_embed: dim(
+                "action_encoder._embed_dict.pose0_position._layer.0.weight",
+                0,
+            )?,
+            action_hidden: dim("action_decoder._decoders.pose0_position.mlps.0.0.weight", 0)?,
+        })
+    }
+
     /// Learned parameters (buffers excluded).
     pub fn n_params(&self) -> usize {
         self.keys()
@@ -424,4 +467,33 @@ pub fn init_weights(sizes: &PolicySizes, seed: u64) -> Result<Weights> {
         tensors.insert(k, t);
     }
     Ok(Weights::new(tensors))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sizes_are_read_back_from_weights() {
+        // Every field unlike the others, so a size read from the wrong tensor shows.
+        let odd = PolicySizes {
+            xf_ff: 24,
+            vit_width: 32,
+            vit_layers: 3,
+            vit_output: 20,
+            bbox_hidden: 12,
+            t5_d_model: 28,
+            t5_layers: 2,
+            t5_heads: 4,
+            t5_d_kv: 6,
+            t5_d_ff: 40,
+            action_embed: 10,
+            action_hidden: 18,
+            ..PolicySizes::tiny(37)
+        };
+        for sizes in [PolicySizes::small(3042), PolicySizes::tiny(37), odd] {
+            let w = init_weights(&sizes, 0).unwrap();
+            assert_eq!(PolicySizes::of_weights(&sizes.cfg(), &w).unwrap(), sizes);
+        }
+    }
 }

@@ -410,24 +410,31 @@ fn harness_train_writes_a_checkpoint_that_loads_and_inspects() {
     }
     let out = dir.path().join("policy.safetensors");
     let tok = crate::golden::fixture("tokenizer_tiny.json");
-    let train = |steps: &str| {
+    let train = |steps: &str, out: &Path, sizes: &[&str]| {
         let o = std::process::Command::new(env!("CARGO_BIN_EXE_harness"))
             .args(["train", "--demos"])
             .arg(&dd)
             .arg("--tokenizer")
             .arg(&tok)
-            .args(["--size", "tiny", "--batch", "2", "--save-every", "2"])
+            .args(sizes)
+            .args(["--batch", "2", "--save-every", "2"])
             .args(["--steps", steps, "-o"])
-            .arg(&out)
+            .arg(out)
             .output()
             .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         String::from_utf8_lossy(&o.stdout).into_owned()
     };
-    let s = train("3");
+    let s = train("3", &out, &["--size", "tiny"]);
     assert!(s.contains("trained 3 steps"), "{s}");
-    let s = train("5");
+    let s = train("5", &out, &["--size", "tiny"]);
     assert!(s.contains("trained 2 steps"), "resumes at step 3: {s}");
+    // A later stage given no sizes keeps the checkpoint's (here not the default preset's).
+    let next = dir.path().join("next.safetensors");
+    train("1", &next, &["--init", out.to_str().unwrap()]);
+    let tiny = PolicySizes::tiny(tokenizer().vocab_size());
+    let ck = vima_harness::model::checkpoint::load(&next).unwrap();
+    assert_eq!(PolicySizes::of_weights(&ck.cfg, &ck.weights).unwrap(), tiny);
 
     let (p, _) = load_policy(&out, &CfgOverrides::default()).unwrap();
     assert_eq!(p.vocab_size(), tokenizer().vocab_size());
