@@ -141,6 +141,23 @@ fn first_stage(dir: &Path, data: &[Sample]) -> (f32, vima_harness::model::checkp
     (loss, vima_harness::model::checkpoint::load(&p).unwrap())
 }
 
+/// A later stage of `cfg` from `ck`, whose loss on `data` must still be `before` (to 1e-5): the
+/// layers `cfg` grows start out computing what the checkpoint computed.
+fn same_loss_from_init(
+    cfg: TrainConfig,
+    ck: &vima_harness::model::checkpoint::Checkpoint,
+    data: &[Sample],
+    before: f32,
+) -> Trainer {
+    let tr = Trainer::from_init(cfg, ck).unwrap();
+    let loss = tr.eval_loss(data).unwrap();
+    assert!(
+        (loss - before).abs() <= 1e-5 * before,
+        "growing changed the loss: {before} -> {loss}"
+    );
+    tr
+}
+
 #[test]
 fn a_second_stage_starts_from_the_first_stages_weights() {
     let dir = tempfile::tempdir().unwrap();
@@ -170,12 +187,7 @@ fn a_later_stage_widens_the_bbox_mlps_and_action_decoder_without_changing_the_ou
     let (bh, ah) = (cfg.sizes.bbox_hidden, cfg.sizes.action_hidden);
     cfg.sizes.bbox_hidden = 2 * bh;
     cfg.sizes.action_hidden = 3 * ah;
-    let mut wide = Trainer::from_init(cfg.clone(), &ck).unwrap();
-    let loss = wide.eval_loss(&data).unwrap();
-    assert!(
-        (loss - narrow).abs() <= 1e-5 * narrow,
-        "widening changed the loss: {narrow} -> {loss}"
-    );
+    let mut wide = same_loss_from_init(cfg, &ck, &data, narrow);
     // The largest magnitude in a block of the bbox MLP's middle layer.
     let block = |w: &vima_harness::model::Weights, (r, nr): (usize, usize), (c, nc)| {
         let t = &w.tensors()["obj_encoder.bbox_mlp.top.3.weight"];
@@ -219,12 +231,7 @@ fn a_later_stage_grows_the_vit_wider_and_deeper_without_changing_what_it_compute
     let (w, layers) = (cfg.sizes.vit_width, cfg.sizes.vit_layers);
     cfg.sizes.vit_width = 2 * w;
     cfg.sizes.vit_layers = layers + 1;
-    let mut grown = Trainer::from_init(cfg.clone(), &ck).unwrap();
-    let loss = grown.eval_loss(&data).unwrap();
-    assert!(
-        (loss - small).abs() <= 1e-5 * small,
-        "growing changed the loss: {small} -> {loss}"
-    );
+    let mut grown = same_loss_from_init(cfg.clone(), &ck, &data, small);
     // The crop features themselves, on crops of every byte value.
     let crops: Vec<u8> = (0..4 * 3 * 32 * 32).map(|i| (i * 37 % 256) as u8).collect();
     let crops = Tensor::from_vec(crops, (4, 3, 32, 32), &Device::Cpu).unwrap();
