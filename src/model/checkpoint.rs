@@ -183,10 +183,16 @@ fn read_top_pickle(path: &Path) -> Result<Object> {
     let file = std::fs::File::open(path).map_err(io_err(path))?;
     let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
         .map_err(|e| damaged(format!("zip archive unreadable ({e})")))?;
-    let name = zip
-        .file_names()
+    let mut names = Vec::with_capacity(zip.len());
+    for n in zip.file_names() {
+        names.push(
+            n.map_err(|e| damaged(format!("zip entry name unreadable ({e})")))?
+                .into_owned(),
+        );
+    }
+    let name = names
+        .into_iter()
         .find(|n| n.ends_with("data.pkl"))
-        .map(str::to_string)
         .ok_or_else(|| ModelError::NotACheckpoint {
             path: path.to_path_buf(),
             reason: "the zip holds no data.pkl".into(),

@@ -295,7 +295,7 @@ impl PromptTokenizer {
                     .normalized(true)
             })
             .collect();
-        let added = inner.add_tokens(&tokens);
+        let added = inner.add_tokens(tokens).map_err(tk_err)?;
         if added != PLACEHOLDERS.len() {
             return Err(TokenizerError::Tokenizer(format!(
                 "added {added} of {} placeholders",
@@ -487,7 +487,7 @@ pub fn train_unigram(texts: &[&str], vocab_size: u32) -> Result<Tokenizer> {
     let model = Unigram::from(pieces, Some(2), false).map_err(terr)?;
 
     let mut tok = Tokenizer::new(model);
-    tok.with_normalizer(Some(normalizer));
+    tok.with_normalizer(Some(normalizer)).map_err(terr)?;
     tok.with_pre_tokenizer(Some(pre_tokenizer));
     let post = TemplateProcessing::builder()
         .try_single(format!("$A {EOS}"))
@@ -502,7 +502,8 @@ pub fn train_unigram(texts: &[&str], vocab_size: u32) -> Result<Tokenizer> {
         PrependScheme::Always,
         true,
     ))));
-    tok.add_special_tokens(&specials);
+    tok.add_special_tokens(specials)
+        .map_err(|e| TokenizerError::Training(e.to_string()))?;
     Ok(tok)
 }
 
@@ -756,7 +757,7 @@ pub(crate) mod tests {
 
         // A file that already holds a placeholder.
         let mut t = train_unigram(&["a b c"], 40).unwrap();
-        t.add_tokens(&[AddedToken::from("{scene}", false)]);
+        t.add_tokens([AddedToken::from("{scene}", false)]).unwrap();
         let e = PromptTokenizer::from_tokenizer(t, "dup", String::new()).unwrap_err();
         assert!(
             matches!(&e, TokenizerError::PlaceholderCollision { token, .. } if token == "{scene}"),
