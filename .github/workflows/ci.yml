@@ -19,6 +19,6 @@ jobs:
           python-version: "3.11"
       - uses: Swatinem/rust-cache@v2
       - name: Format and lints
-        run: cargo fmt --check && cargo clippy --all-targets -- -D warnings
+        run: cargo fmt --check && cargo clippy --release --all-targets -- -D warnings
       - name: Tests
         run: bash .ci/run
