@@ -152,14 +152,17 @@ fn scene_task(task: &str) -> bool {
 #[test]
 fn oracle_succeeds_on_every_level1_task() {
     let tasks: Vec<String> = LEVEL1_TASKS.iter().map(|s| s.to_string()).collect();
-    let jobs = make_jobs(&tasks, 50, 0, PolicyKind::Oracle);
+    // 20 seeds a task: at the 95% bar one miss in 20 passes and two fail. (It was 50: the
+    // test alone took 134 s, half the integration binary's wall time.)
+    const EPISODES: u64 = 20;
+    let jobs = make_jobs(&tasks, EPISODES, 0, PolicyKind::Oracle);
     let t0 = std::time::Instant::now();
     let report = pool(2).run(jobs, |_| {}).expect("run");
     eprintln!(
-        "13 x 50 oracle episodes, 2 workers: {:.1} s",
+        "13 x {EPISODES} oracle episodes, 2 workers: {:.1} s",
         t0.elapsed().as_secs_f64()
     );
-    assert_eq!(report.records.len(), 13 * 50);
+    assert_eq!(report.records.len(), 13 * EPISODES as usize);
     let summary = summarize(&report.records);
     for s in &summary {
         eprintln!("{:<28} {}/{}", s.task, s.successes, s.episodes);
