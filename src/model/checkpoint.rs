@@ -183,20 +183,18 @@ fn read_top_pickle(path: &Path) -> Result<Object> {
     let file = std::fs::File::open(path).map_err(io_err(path))?;
     let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
         .map_err(|e| damaged(format!("zip archive unreadable ({e})")))?;
-    let mut names = Vec::with_capacity(zip.len());
+    let mut data_pkl = None;
     for n in zip.file_names() {
-        names.push(
-            n.map_err(|e| damaged(format!("zip entry name unreadable ({e})")))?
-                .into_owned(),
-        );
+        let n = n.map_err(|e| damaged(format!("zip entry name unreadable ({e})")))?;
+        if n.ends_with("data.pkl") {
+            data_pkl = Some(n.into_owned());
+            break;
+        }
     }
-    let name = names
-        .into_iter()
-        .find(|n| n.ends_with("data.pkl"))
-        .ok_or_else(|| ModelError::NotACheckpoint {
-            path: path.to_path_buf(),
-            reason: "the zip holds no data.pkl".into(),
-        })?;
+    let name = data_pkl.ok_or_else(|| ModelError::NotACheckpoint {
+        path: path.to_path_buf(),
+        reason: "the zip holds no data.pkl".into(),
+    })?;
     let entry = zip
         .by_name(&name)
         .map_err(|e| damaged(format!("{name}: {e}")))?;

@@ -502,8 +502,7 @@ pub fn train_unigram(texts: &[&str], vocab_size: u32) -> Result<Tokenizer> {
         PrependScheme::Always,
         true,
     ))));
-    tok.add_special_tokens(specials)
-        .map_err(|e| TokenizerError::Training(e.to_string()))?;
+    tok.add_special_tokens(specials).map_err(terr)?;
     Ok(tok)
 }
 

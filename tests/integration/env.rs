@@ -152,8 +152,7 @@ fn scene_task(task: &str) -> bool {
 #[test]
 fn oracle_succeeds_on_every_level1_task() {
     let tasks: Vec<String> = LEVEL1_TASKS.iter().map(|s| s.to_string()).collect();
-    // 20 seeds a task: at the 95% bar one miss in 20 passes and two fail. (It was 50: the
-    // test alone took 134 s, half the integration binary's wall time.)
+    // 20 seeds a task (about 55 s on 2 cores): at the 95% bar one miss in 20 passes, two fail.
     const EPISODES: u64 = 20;
     let jobs = make_jobs(&tasks, EPISODES, 0, PolicyKind::Oracle);
     let t0 = std::time::Instant::now();
