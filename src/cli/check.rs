@@ -345,6 +345,7 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
             },
             demo_dir: None,
             oracle_targets: false,
+            blind: false,
         })
         .collect();
     if !jobs.is_empty() {

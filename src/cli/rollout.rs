@@ -40,6 +40,10 @@ pub struct RolloutArgs {
     /// visits as that step's training target (corrections for `harness train`, DAgger-style).
     #[arg(long, requires = "record_demos")]
     pub oracle_targets: bool,
+    /// Blank camera images (the built-in simulator renders nothing): for oracle policies,
+    /// which read no image; same outcomes, a fraction of the time.
+    #[arg(long, conflicts_with = "record_demos")]
+    pub blind: bool,
     /// Worker processes (one env each).
     #[arg(long, default_value_t = 1)]
     pub workers: usize,
@@ -85,6 +89,11 @@ pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvErro
         shuffle_seed: None,
         defense: None,
     };
+    if args.blind && args.policy == PolicyKind::Vima {
+        return Err(EnvError::Policy(
+            "--blind is for oracle policies: the VIMA policy reads the images".into(),
+        ));
+    }
     make_policy(args.policy, &spec)?;
     let tasks = parse_tasks(&args.tasks)?;
     let mut jobs = make_jobs(&tasks, args.episodes, args.seed, args.policy);
@@ -92,6 +101,7 @@ pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvErro
         j.agent.clone_from(&spec);
         j.demo_dir.clone_from(&args.record_demos);
         j.oracle_targets = args.oracle_targets;
+        j.blind = args.blind;
     }
     run_with_progress(cfg, jobs)
 }

@@ -32,6 +32,11 @@ pub struct Job {
     /// step's training target.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub oracle_targets: bool,
+    /// Skip the camera renders (blank images) where the env can: for oracle runs whose
+    /// observations nobody reads, three quarters of an episode's time. The outcome is the
+    /// same; the trace hash then covers blank images. Upstream's env always renders.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub blind: bool,
 }
 
 /// The demo file a job records.
@@ -133,6 +138,9 @@ pub fn serve(
                 env = None; // drop closes the previous env first
                 env = Some(PyEnv::new(module, &job.task, job.seed)?);
             }
+            env.as_mut()
+                .expect("env made above")
+                .set_render(!job.blind)?;
             let mut policy = make_policy(job.policy, &job.agent)?;
             let mut policy = FaultAfterFirstAct(policy.as_mut());
             let Some(dir) = &job.demo_dir else {
@@ -518,6 +526,7 @@ pub fn make_jobs(tasks: &[String], episodes: u64, seed: u64, policy: PolicyKind)
                 agent: AgentSpec::default(),
                 demo_dir: None,
                 oracle_targets: false,
+                blind: false,
             });
         }
     }
@@ -569,6 +578,7 @@ mod tests {
             agent: AgentSpec::default(),
             demo_dir: None,
             oracle_targets: false,
+            blind: true,
         };
         let s = serde_json::to_string(&j).unwrap();
         assert!(!s.contains('\n'));

@@ -264,6 +264,19 @@ impl PyEnv {
         &self.task
     }
 
+    /// Turns the camera renders on or off where the env supports it (the built-in simulator's
+    /// `render_images`); an env without the attribute always renders.
+    pub fn set_render(&mut self, on: bool) -> Result<(), EnvError> {
+        Python::attach(|py| -> PyResult<()> {
+            let env = self.env.bind(py);
+            if env.hasattr("render_images")? {
+                env.setattr("render_images", on)?;
+            }
+            Ok(())
+        })
+        .map_err(py_err)
+    }
+
     pub fn close(&mut self) {
         Python::attach(|py| {
             let _ = self.env.bind(py).call_method0("close");

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::time::Duration;
 
-use vima_harness::env::pool::{make_jobs, summarize, Pool, PoolConfig, TaskSummary};
+use vima_harness::env::pool::{make_jobs, summarize, Job, Pool, PoolConfig, TaskSummary};
 use vima_harness::env::python::{EnvModule, PyEnv};
 use vima_harness::env::{
     run_episode, EpisodeEnv, Oracle, OraclePolicy, PickRule, PlaceholderType, PolicyKind,
@@ -149,12 +149,21 @@ fn scene_task(task: &str) -> bool {
     )
 }
 
+/// The oracle reads no image: its episodes run without camera renders, same outcomes (the
+/// determinism test below checks that).
+fn blind(mut jobs: Vec<Job>) -> Vec<Job> {
+    for j in &mut jobs {
+        j.blind = true;
+    }
+    jobs
+}
+
 #[test]
 fn oracle_succeeds_on_every_level1_task() {
     let tasks: Vec<String> = LEVEL1_TASKS.iter().map(|s| s.to_string()).collect();
-    // 20 seeds a task (about 55 s on 2 cores): at the 95% bar one miss in 20 passes, two fail.
+    // 20 seeds a task: at the 95% bar one miss in 20 passes, two fail.
     const EPISODES: u64 = 20;
-    let jobs = make_jobs(&tasks, EPISODES, 0, PolicyKind::Oracle);
+    let jobs = blind(make_jobs(&tasks, EPISODES, 0, PolicyKind::Oracle));
     let t0 = std::time::Instant::now();
     let report = pool(2).run(jobs, |_| {}).expect("run");
     eprintln!(
@@ -186,7 +195,7 @@ fn assert_every_task_succeeds(summary: &[TaskSummary], min: f64) {
 /// A deterministic-pick oracle solves at least 90% of 10 episodes of every task.
 fn assert_solves_every_task(kind: PolicyKind) {
     let tasks: Vec<String> = LEVEL1_TASKS.iter().map(|s| s.to_string()).collect();
-    let jobs = make_jobs(&tasks, 10, 100, kind);
+    let jobs = blind(make_jobs(&tasks, 10, 100, kind));
     let report = pool(2).run(jobs, |_| {}).expect("run");
     assert_every_task_succeeds(&summarize(&report.records), 0.9);
 }
@@ -400,9 +409,18 @@ fn same_seed_gives_identical_observations() {
     let jobs = make_jobs(&["rotate".to_string()], 3, 7, PolicyKind::Oracle);
     let report = pool(1).run(jobs, |_| {}).expect("run");
     let mut env = PyEnv::new(&module, "rotate", 0).expect("make");
-    for r in &report.records {
+    let jobs = make_jobs(&["rotate".to_string()], 3, 7, PolicyKind::Oracle);
+    let no_images = pool(1).run(blind(jobs), |_| {}).expect("run");
+    for (r, b) in report.records.iter().zip(&no_images.records) {
         let here = run_episode(&mut env, &mut OraclePolicy::default(), r.job.seed).unwrap();
-        assert_eq!(r.outcome.as_ref().unwrap().trace_hash, here.trace_hash);
+        let (o, b) = (r.outcome.as_ref().unwrap(), b.outcome.as_ref().unwrap());
+        assert_eq!(o.trace_hash, here.trace_hash);
+        // Blind runs: the same episode, but blank images in the hash.
+        assert_eq!(
+            (o.success, o.failure, o.steps, o.reset_seed),
+            (b.success, b.failure, b.steps, b.reset_seed)
+        );
+        assert_ne!(o.trace_hash, b.trace_hash, "blind runs hash blank images");
     }
 }
 

@@ -53,7 +53,11 @@ def yaw_error(a, b, sym):
     return min(d, sym - d)
 
 
-def render(client, views=VIEWS):
+def render(client, views=VIEWS, blank=False):
+    if blank:
+        # No camera: the images' shapes and dtypes, all zero ("blind" runs of the oracle).
+        return ({v: np.zeros((3, H, W), np.uint8) for v in views},
+                {v: np.zeros((H, W), np.uint8) for v in views})
     rgb, segm = {}, {}
     for v in views:
         view, proj = CAMERAS[v]
@@ -210,6 +214,8 @@ class Env:
             raise AssertionError("depth is not supported")
         self.task = task
         self.modalities = list(modalities)
+        # False: every image is blank (set by the harness for oracle runs that read none).
+        self.render_images = True
         self.client = p.connect(p.DIRECT)
         self.aux = p.connect(p.DIRECT)  # prompt images: one reused client, reset per image
         self.build = Builder(self.client)
@@ -301,7 +307,7 @@ class Env:
         return self._obs(), 0, bool(success or failure), info
 
     def _obs(self):
-        rgb, segm = render(self.client)
+        rgb, segm = render(self.client, blank=not self.render_images)
         obs = {}
         if "rgb" in self.modalities:
             obs["rgb"] = rgb
@@ -408,7 +414,7 @@ class Env:
         size = size or A.nominal_size(shape, self.rng)
         self.aux_build.body(shape, size, texture, (0.5, 0.0, 0.0), math.pi / 2, mass=0.0,
                             collision=False, scaling=scaling, gray=gray, scale_z=scale_z)
-        rgb, segm = render(c)
+        rgb, segm = render(c, blank=not self.render_images)
         segm = dict(segm)
         segm["obj_info"] = {"obj_id": 0, "obj_name": shape,
                             "obj_color": "gray" if gray else texture}
@@ -425,7 +431,7 @@ class Env:
             bid, _ = self.aux_build.body(shape, size, texture, (xy[0], xy[1], z), yaw, mass=0.0,
                                          collision=False, scale_z=scale_z)
             info.append({"obj_id": bid, "obj_name": shape, "obj_color": texture})
-        rgb, segm = render(c)
+        rgb, segm = render(c, blank=not self.render_images)
         segm = dict(segm)
         segm["obj_info"] = info
         return {"rgb": rgb, "segm": segm, "placeholder_type": "scene"}
