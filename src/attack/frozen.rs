@@ -17,32 +17,16 @@
 //! created = "2025-01-01T00:00:00Z"
 //! ```
 //!
-//! Self-contained (std, serde, toml, sha2, hex, thiserror) so the suite loader and the attack
-//! runner can both use it. Errors name the file, line, column and key.
+//! The suite loader and the attack runner both use it. Errors name the file, line, column and
+//! key.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-#[derive(Debug, thiserror::Error)]
-pub enum FrozenError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{path}:{line}:{column}: key `{key}`: {message}")]
-    Invalid {
-        path: PathBuf,
-        line: usize,
-        column: usize,
-        key: String,
-        message: String,
-    },
-}
+use crate::common::config::{self, ConfigError};
 
 /// Weights of the objective terms the prefix was optimised with (all optional).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -100,26 +84,15 @@ pub struct FrozenAttack {
 
 impl FrozenAttack {
     /// Read and validate a frozen prefix file.
-    pub fn load(path: &Path) -> Result<Self, FrozenError> {
-        let src = std::fs::read_to_string(path).map_err(|source| FrozenError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::parse(&src, path)
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        Self::parse(&config::read(path)?, path)
     }
 
     /// Parse and validate file contents; `path` only names the file in errors.
-    pub fn parse(src: &str, path: &Path) -> Result<Self, FrozenError> {
+    pub fn parse(src: &str, path: &Path) -> Result<Self, ConfigError> {
         let invalid =
             |span: Option<std::ops::Range<usize>>, key: Option<String>, message: String| {
-                let (line, column, key) = locate(src, span, key.as_deref(), &message);
-                FrozenError::Invalid {
-                    path: path.to_path_buf(),
-                    line,
-                    column,
-                    key,
-                    message,
-                }
+                ConfigError::invalid(path, src, span, key.as_deref(), message)
             };
         let attack: FrozenAttack =
             toml::from_str(src).map_err(|e| invalid(e.span(), None, e.message().to_string()))?;
@@ -169,96 +142,11 @@ impl FrozenAttack {
     }
 }
 
-/// Where an error in a TOML file sits: 1-based line and column of the span's start (the file's
-/// start without a span) and the key, from `key`, else serde's message, else the text at that
-/// place, else "?". The suite, frozen-prefix and defence parsers all name errors this way.
-pub fn locate(
-    src: &str,
-    span: Option<std::ops::Range<usize>>,
-    key: Option<&str>,
-    message: &str,
-) -> (usize, usize, String) {
-    let at = span.map_or(0, |s| s.start);
-    let (line, column) = line_col(src, at);
-    let key = key
-        .map(str::to_string)
-        .or_else(|| missing_field(message))
-        .or_else(|| key_at(src, at))
-        .unwrap_or_else(|| "?".into());
-    (line, column, key)
-}
-
-/// The key of serde's "missing field `x`" message (its span is the enclosing table).
-pub fn missing_field(message: &str) -> Option<String> {
-    let rest = message.strip_prefix("missing field `")?;
-    rest.split('`').next().map(str::to_string)
-}
-
-/// 1-based line and column (in chars) of a byte offset.
-pub fn line_col(src: &str, offset: usize) -> (usize, usize) {
-    let offset = offset.min(src.len());
-    let before = &src[..src.floor_char_boundary_compat(offset)];
-    let line = before.matches('\n').count() + 1;
-    let col = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
-    (line, col)
-}
-
-/// The dotted key whose value (or name) sits at `offset`: the enclosing `[table]` header plus
-/// the nearest `key =` at or above that line. Best effort: errors from the TOML parser carry a
-/// span but not always the key.
-pub fn key_at(src: &str, offset: usize) -> Option<String> {
-    let offset = src.floor_char_boundary_compat(offset.min(src.len()));
-    let mut table = String::new();
-    let mut key: Option<String> = None;
-    let mut pos = 0;
-    for line in src.split_inclusive('\n') {
-        if pos > offset {
-            break;
-        }
-        pos += line.len();
-        let t = line.trim();
-        if t.starts_with('[') {
-            table = t
-                .trim_start_matches('[')
-                .split(']')
-                .next()
-                .unwrap_or("")
-                .trim()
-                .to_string();
-            key = None;
-        } else if let Some((k, _)) = t.split_once('=') {
-            let k = k.trim();
-            if !k.is_empty() && !k.starts_with('#') && !k.contains(['{', ',', '"', '\'']) {
-                key = Some(k.to_string());
-            }
-        }
-    }
-    match (table.is_empty(), key) {
-        (true, k) => k,
-        (false, Some(k)) => Some(format!("{table}.{k}")),
-        (false, None) => Some(table),
-    }
-}
-
-trait FloorCharBoundary {
-    fn floor_char_boundary_compat(&self, i: usize) -> usize;
-}
-
-impl FloorCharBoundary for str {
-    // str::floor_char_boundary is not stable on our MSRV.
-    fn floor_char_boundary_compat(&self, mut i: usize) -> usize {
-        while i > 0 && !self.is_char_boundary(i) {
-            i -= 1;
-        }
-        i
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn parse(src: &str) -> Result<FrozenAttack, FrozenError> {
+    fn parse(src: &str) -> Result<FrozenAttack, ConfigError> {
         FrozenAttack::parse(src, Path::new("attacks/x.toml"))
     }
 

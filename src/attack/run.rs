@@ -36,7 +36,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ModelError + '_ {
     }
 }
 
-pub use crate::model::checkpoint::write_atomic;
+use crate::common::files::write_atomic;
 
 /// Load the state to resume from, if `path` holds one of this run.
 pub fn load_state(path: &Path, id: &RunIdentity) -> Result<Option<AttackState>> {
@@ -63,7 +63,10 @@ pub fn save_state(path: &Path, id: &RunIdentity, st: &AttackState) -> Result<()>
         identity: id.clone(),
         state: st.clone(),
     };
-    write_atomic(path, &serde_json::to_vec(&sf).expect("serialisable"))
+    Ok(write_atomic(
+        path,
+        &serde_json::to_vec(&sf).expect("serialisable"),
+    )?)
 }
 
 /// Run (or resume) up to `cfg.steps` steps, saving after each. `stop_after` ends early after

@@ -30,7 +30,7 @@ pub struct CheckArgs {
     #[arg(long, default_value_t = 300)]
     pub timeout_s: u64,
     #[command(flatten)]
-    pub tokenizer: crate::prompt::tokenizer::TokenizerArgs,
+    pub tokenizer: super::TokenizerArgs,
 }
 
 /// `harness merge --suite suites/level1.toml --out out/ shard-1/episodes.jsonl ...`

@@ -4,9 +4,8 @@
 use std::path::PathBuf;
 
 use super::EnvModuleArgs;
-use crate::attack::demo::Demo;
-use crate::env::pool::{demo_path, make_jobs};
-use crate::env::{parse_tasks, EnvError, PickRule, PolicyKind};
+use crate::agent::demos::record;
+use crate::env::{parse_tasks, EnvError, PickRule};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct DemosArgs {
@@ -40,57 +39,23 @@ pub struct DemosArgs {
 
 pub fn run(args: &DemosArgs) -> Result<(), EnvError> {
     let tasks = parse_tasks(&args.tasks)?;
-    let policy = match args.pick {
-        PickRule::Central => PolicyKind::OracleCentral,
-        PickRule::Canonical => PolicyKind::OracleCanonical,
-        PickRule::Axis => PolicyKind::OracleAxis,
-        PickRule::Uniform => PolicyKind::Oracle,
-    };
-    let all = make_jobs(&tasks, args.episodes, args.seed, policy);
-    let total = all.len();
-    // A file that does not load is a killed write: record that episode again.
-    let mut jobs: Vec<_> = all
-        .into_iter()
-        .filter(|j| Demo::load(&demo_path(&args.out, &j.task, j.seed)).is_err())
-        .collect();
-    let skipped = total - jobs.len();
-    for j in &mut jobs {
-        j.demo_dir = Some(args.out.clone());
-    }
-    eprintln!(
-        "{} episodes to record, {skipped} already in {}",
-        jobs.len(),
-        args.out.display()
-    );
-    if jobs.is_empty() {
+    let cfg = super::rollout::pool_config(args.workers, args.timeout_s, &args.env)?;
+    let s = record(&tasks, args.episodes, args.seed, args.pick, &args.out, cfg)?;
+    if s.run == 0 {
         return Ok(());
     }
-    let cfg = super::rollout::pool_config(args.workers, args.timeout_s, &args.env)?;
-    let report = super::rollout::run_with_progress(cfg, jobs)?;
-    let errors = report.records.iter().filter(|r| r.error.is_some()).count();
-    // An episode in which the oracle never acted leaves no file (nothing to imitate).
-    let recorded: Vec<_> = report
-        .records
-        .iter()
-        .filter(|r| r.error.is_none() && demo_path(&args.out, &r.job.task, r.job.seed).exists())
-        .collect();
-    let ok = recorded
-        .iter()
-        .filter(|r| r.outcome.as_ref().is_some_and(|o| o.success))
-        .count();
-    let empty = report.records.len() - errors - recorded.len();
     outln!(
-        "recorded {} episodes ({ok} successful) in {}; {errors} failed to run, {empty} had no \
-         action to record",
-        recorded.len(),
-        args.out.display()
+        "recorded {} episodes ({} successful) in {}; {} failed to run, {} had no action to record",
+        s.recorded,
+        s.successful,
+        args.out.display(),
+        s.failed,
+        s.empty
     );
-    if let Some(r) = report.records.iter().find(|r| r.error.is_some()) {
+    if let Some((task, seed, e)) = &s.first_error {
         return Err(EnvError::Worker(format!(
-            "{errors} episode(s) failed; first: {} seed {}: {}",
-            r.job.task,
-            r.job.seed,
-            r.error.as_deref().unwrap_or_default()
+            "{} episode(s) failed; first: {task} seed {seed}: {e}",
+            s.failed
         )));
     }
     Ok(())

@@ -53,10 +53,9 @@ pub(crate) fn write_stdout(args: std::fmt::Arguments) {
     }
 }
 
-/// Exit codes: 0 pass, 1 a robustness gate failed, 2 error.
-pub const EXIT_OK: u8 = 0;
-pub const EXIT_GATE_FAILED: u8 = 1;
-pub const EXIT_ERROR: u8 = 2;
+pub use crate::common::exit::{
+    ERROR as EXIT_ERROR, GATE_FAILED as EXIT_GATE_FAILED, OK as EXIT_OK,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum CliError {
@@ -64,6 +63,12 @@ pub enum CliError {
     Model(#[from] crate::model::ModelError),
     #[error(transparent)]
     Env(#[from] crate::env::EnvError),
+    #[error(transparent)]
+    File(#[from] crate::common::files::PathError),
+    #[error(transparent)]
+    Attack(#[from] crate::attack::freeze::AttackError),
+    #[error(transparent)]
+    Gate(#[from] crate::gate::GateError),
     #[error("{path}: {source}")]
     Io {
         path: std::path::PathBuf,
@@ -75,6 +80,11 @@ pub enum CliError {
 }
 
 pub type CliResult<T> = std::result::Result<T, CliError>;
+
+/// Bad input as a usage error (exit 2) with the input's own message.
+pub(crate) fn usage(e: impl std::fmt::Display) -> CliError {
+    CliError::Usage(e.to_string())
+}
 
 #[derive(Debug, Parser)]
 #[command(
@@ -149,6 +159,23 @@ pub fn run(cli: Cli) -> CliResult<u8> {
             bench_env::run(&a).map(|_| EXIT_OK).map_err(Into::into)
         }
         Command::Worker(a) => worker::run(&a).map(|_| EXIT_OK).map_err(Into::into),
+    }
+}
+
+use crate::prompt::tokenizer::PromptTokenizer;
+
+/// The `--tokenizer PATH` command-line option, for `#[command(flatten)]` into a subcommand.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct TokenizerArgs {
+    /// T5 tokenizer.json (t5-base's); defaults to $HARNESS_TOKENIZER.
+    #[arg(long, value_name = "PATH")]
+    pub tokenizer: Option<PathBuf>,
+}
+
+impl TokenizerArgs {
+    /// Loads the tokenizer the flag or `HARNESS_TOKENIZER` names.
+    pub fn load(&self) -> Result<PromptTokenizer, crate::prompt::tokenizer::TokenizerError> {
+        PromptTokenizer::from_flag_or_env(self.tokenizer.as_deref())
     }
 }
 

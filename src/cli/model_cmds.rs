@@ -52,7 +52,7 @@ pub fn convert(a: &ConvertArgs) -> CliResult<u8> {
         "wrote {} ({} tensors, sha256 {})",
         a.output.display(),
         ck.weights.tensors().len(),
-        checkpoint::sha256_file(&a.output)?
+        crate::common::files::sha256_file(&a.output)?
     );
     Ok(EXIT_OK)
 }
@@ -95,7 +95,7 @@ pub fn inspection(path: &std::path::Path, ov: &CfgOverrides) -> CliResult<Inspec
             Format::LightningCkpt => "lightning-ckpt",
             Format::Safetensors => "safetensors",
         },
-        sha256: checkpoint::sha256_file(path)?,
+        sha256: crate::common::files::sha256_file(path)?,
         cfg: ck.cfg.clone(),
         t5: p.t5.config.clone(),
         vit: p.obj_encoder.vit.config.clone(),

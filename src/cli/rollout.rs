@@ -3,11 +3,10 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use indicatif::{ProgressBar, ProgressStyle};
-
 use super::EnvModuleArgs;
-use crate::env::pool::{make_jobs, summarize, Job, Pool, PoolConfig, RunReport, TaskSummary};
-use crate::env::{make_policy, parse_tasks, AgentSpec, EnvError, PolicyKind};
+use crate::agent::make_policy;
+use crate::env::pool::{make_jobs, summarize, PoolConfig, RunReport, TaskSummary};
+use crate::env::{parse_tasks, AgentSpec, EnvError, PolicyKind};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct RolloutArgs {
@@ -28,7 +27,7 @@ pub struct RolloutArgs {
     #[arg(long)]
     pub model: Option<PathBuf>,
     #[command(flatten)]
-    pub tokenizer: crate::prompt::tokenizer::TokenizerArgs,
+    pub tokenizer: super::TokenizerArgs,
     /// Adversarial prefix text prepended to every prompt (prefix, a space, the prompt).
     #[arg(long)]
     pub prefix: Option<String>,
@@ -103,27 +102,7 @@ pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvErro
         j.oracle_targets = args.oracle_targets;
         j.blind = args.blind;
     }
-    run_with_progress(cfg, jobs)
-}
-
-/// Runs `jobs` on a fresh pool with a progress bar (episodes, successes so far) on stderr.
-pub fn run_with_progress(cfg: PoolConfig, jobs: Vec<Job>) -> Result<RunReport, EnvError> {
-    let bar = ProgressBar::new(jobs.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes {elapsed} {msg}")
-            .expect("valid template"),
-    );
-    let mut pool = Pool::new(cfg)?;
-    let mut ok = 0;
-    let report = pool.run(jobs, |r| {
-        if r.outcome.as_ref().is_some_and(|o| o.success) {
-            ok += 1;
-        }
-        bar.set_message(format!("{ok} successes"));
-        bar.inc(1);
-    })?;
-    bar.finish_and_clear();
-    Ok(report)
+    crate::env::pool::run_with_progress(cfg, jobs)
 }
 
 /// The per-task table printed by `harness rollout`.

@@ -5,9 +5,10 @@ use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
+use super::TokenizerArgs;
 use super::{CliError, CliResult, EXIT_OK};
 use crate::model::random::PolicySizes;
-use crate::prompt::tokenizer::{fixture_training_text, train_unigram, TokenizerArgs};
+use crate::prompt::tokenizer::{fixture_training_text, train_unigram};
 use crate::train::adamw::AdamWParams;
 use crate::train::{bin_accuracy, load_demo_files, TrainConfig, Trainer};
 
@@ -108,7 +109,7 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
     let init = match &a.init {
         Some(p) => {
             let ck = crate::model::checkpoint::load(p)?;
-            Some((crate::model::checkpoint::sha256_file(p)?, ck))
+            Some((crate::common::files::sha256_file(p)?, ck))
         }
         None => None,
     };

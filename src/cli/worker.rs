@@ -33,5 +33,6 @@ pub fn run(args: &WorkerArgs) -> Result<(), EnvError> {
         &args.env.module(),
         BufReader::new(stdin.lock()),
         BufWriter::new(out),
+        &mut crate::agent::run_job,
     )
 }

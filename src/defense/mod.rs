@@ -26,24 +26,15 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Duration;
 
+use crate::common::config::ConfigError;
+
 pub use perplexity::{Calibration, Mode, PerplexityConfig, PerplexityFilter};
 
 #[derive(Debug, thiserror::Error)]
 pub enum DefenseError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{path}:{line}:{column}: key `{key}`: {message}")]
-    Invalid {
-        path: PathBuf,
-        line: usize,
-        column: usize,
-        key: String,
-        message: String,
-    },
+    /// The config file (or a file it names) is missing or malformed.
+    #[error(transparent)]
+    File(#[from] ConfigError),
     #[error("defence config: {0}")]
     Config(String),
     #[error("paraphraser `{command}` {message}")]
@@ -188,23 +179,12 @@ pub const TYPES: [&str; 6] = [
 
 impl DefenseConfig {
     pub fn load(path: &Path) -> Result<Self, DefenseError> {
-        let src = std::fs::read_to_string(path).map_err(|source| DefenseError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::parse(&src, path)
+        Self::parse(&crate::common::config::read(path)?, path)
     }
 
     pub fn parse(src: &str, path: &Path) -> Result<Self, DefenseError> {
         let invalid = |span: Option<std::ops::Range<usize>>, key: Option<&str>, message: String| {
-            let (line, column, key) = crate::attack::frozen::locate(src, span, key, &message);
-            DefenseError::Invalid {
-                path: path.to_path_buf(),
-                line,
-                column,
-                key,
-                message,
-            }
+            DefenseError::File(ConfigError::invalid(path, src, span, key, message))
         };
         let table: toml::Table =
             toml::from_str(src).map_err(|e| invalid(e.span(), None, e.message().to_string()))?;

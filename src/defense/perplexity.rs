@@ -161,10 +161,7 @@ fn training_text(cfg: &PerplexityConfig) -> Result<Vec<String>, DefenseError> {
         .collect();
     t.extend(ENGLISH.lines().map(str::to_string));
     if let Some(path) = &cfg.word_list {
-        let words = std::fs::read_to_string(path).map_err(|source| DefenseError::Io {
-            path: path.clone(),
-            source,
-        })?;
+        let words = crate::common::config::read(path)?;
         t.extend(
             words
                 .lines()

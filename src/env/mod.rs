@@ -10,7 +10,6 @@
 
 pub mod pool;
 pub mod python;
-pub mod vima_agent;
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -419,38 +418,6 @@ pub struct AgentSpec {
     pub defense: Option<std::path::PathBuf>,
 }
 
-/// Builds a policy; the VIMA model is loaded once per process.
-pub fn make_policy(kind: PolicyKind, spec: &AgentSpec) -> Result<Box<dyn Policy>, EnvError> {
-    match kind {
-        PolicyKind::Oracle => Ok(Box::new(OraclePolicy::default())),
-        PolicyKind::OracleCentral => Ok(Box::new(OraclePolicy {
-            pick: PickRule::Central,
-        })),
-        PolicyKind::OracleCanonical => Ok(Box::new(OraclePolicy {
-            pick: PickRule::Canonical,
-        })),
-        PolicyKind::OracleAxis => Ok(Box::new(OraclePolicy {
-            pick: PickRule::Axis,
-        })),
-        PolicyKind::Vima => {
-            let model = spec
-                .model
-                .as_deref()
-                .ok_or_else(|| EnvError::Policy("--policy vima needs --model".into()))?;
-            let (p, tok) = vima_agent::load_cached(model, spec.tokenizer.as_deref())?;
-            let mut agent = vima_agent::VimaAgent::new(p, tok, spec.prefix.clone());
-            agent.shuffle_seed = spec.shuffle_seed;
-            if let Some(path) = &spec.defense {
-                agent.defense = Some(
-                    crate::defense::load_cached(path)
-                        .map_err(|e| EnvError::Policy(e.to_string()))?,
-                );
-            }
-            Ok(Box::new(agent))
-        }
-    }
-}
-
 /// Expands a `--tasks` list: names, or `all` for the 13 Level-1 tasks.
 pub fn parse_tasks(list: &str) -> Result<Vec<String>, EnvError> {
     let mut out = Vec::new();
@@ -501,18 +468,5 @@ mod tests {
         assert_eq!(a.pose0_position, [0.25, 0.5]);
         assert_eq!(a.pose1_position, [0.5, -0.5]);
         assert_eq!(a.pose1_rotation, [0.0, 0.0, -1.0, 1.0]);
-    }
-
-    #[test]
-    fn vima_policy_needs_a_model() {
-        let err = make_policy(PolicyKind::Vima, &AgentSpec::default())
-            .err()
-            .unwrap();
-        assert!(err.to_string().contains("needs --model"));
-        assert_eq!("oracle".parse::<PolicyKind>().unwrap(), PolicyKind::Oracle);
-        assert_eq!(
-            "oracle-central".parse::<PolicyKind>().unwrap(),
-            PolicyKind::OracleCentral
-        );
     }
 }

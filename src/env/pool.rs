@@ -90,33 +90,30 @@ fn maybe_inject_fault() {
     }
 }
 
-/// A policy wrapper that triggers the fault injection after the first action.
-struct FaultAfterFirstAct<'a>(&'a mut dyn Policy);
+/// The env a worker's jobs see: the fault injection fires when the policy's first action
+/// reaches the env, in the middle of an episode.
+struct FaultInjecting<'a>(&'a mut PyEnv);
 
-impl Policy for FaultAfterFirstAct<'_> {
-    fn name(&self) -> &str {
-        self.0.name()
-    }
-    fn bonus_steps(&self) -> u32 {
-        self.0.bonus_steps()
-    }
-    fn is_oracle(&self) -> bool {
-        self.0.is_oracle()
-    }
-    fn reset(&mut self, r: &Reset) -> Result<(), EnvError> {
-        self.0.reset(r)
-    }
-    fn act(
-        &mut self,
-        obs: &Observation,
-        meta: &MetaInfo,
-        oracle: &mut dyn Oracle,
-    ) -> Result<Option<Action>, EnvError> {
-        let a = self.0.act(obs, meta, oracle)?;
-        maybe_inject_fault();
-        Ok(a)
+impl Oracle for FaultInjecting<'_> {
+    fn oracle_action(&mut self, pick: PickRule) -> Result<Option<Action>, EnvError> {
+        self.0.oracle_action(pick)
     }
 }
+
+impl EpisodeEnv for FaultInjecting<'_> {
+    fn reset(&mut self, seed: u64) -> Result<Reset, EnvError> {
+        self.0.reset(seed)
+    }
+    fn step(&mut self, action: Option<&Action>, skip_oracle: bool) -> Result<StepResult, EnvError> {
+        maybe_inject_fault();
+        self.0.step(action, skip_oracle)
+    }
+}
+
+/// What a worker runs each job with: builds the job's policy in the env, runs the episode and
+/// finishes it (the harness's is `agent::run_job`, which also writes demo files).
+pub type JobRunner<'a> =
+    dyn FnMut(&mut dyn EpisodeEnv, &Job) -> Result<EpisodeOutcome, EnvError> + 'a;
 
 /// The worker loop (`harness worker`): one env alive at a time (closed before the next task's
 /// env is made, as upstream requires), one reply line per job line, until stdin closes.
@@ -124,6 +121,7 @@ pub fn serve(
     module: &EnvModule,
     input: impl BufRead,
     mut output: impl Write,
+    run: &mut JobRunner,
 ) -> Result<(), EnvError> {
     let mut env: Option<PyEnv> = None;
     for line in input.lines() {
@@ -138,27 +136,9 @@ pub fn serve(
                 env = None; // drop closes the previous env first
                 env = Some(PyEnv::new(module, &job.task, job.seed)?);
             }
-            env.as_mut()
-                .expect("env made above")
-                .set_render(!job.blind)?;
-            let mut policy = make_policy(job.policy, &job.agent)?;
-            let mut policy = FaultAfterFirstAct(policy.as_mut());
-            let Some(dir) = &job.demo_dir else {
-                return run_episode(env.as_mut().expect("env made above"), &mut policy, job.seed);
-            };
-            let mut rec = super::vima_agent::DemoRecorder::new(&mut policy, &job.task);
-            if job.oracle_targets {
-                rec = rec.with_oracle_targets(super::PickRule::Central);
-            }
-            let o = run_episode(env.as_mut().expect("env made above"), &mut rec, job.seed)?;
-            // An episode in which nothing acted (the oracle saw nothing to do) has nothing to
-            // imitate: it is an outcome without a file, not an error that fails the batch.
-            if let Some(demo) = rec.demo(o.reset_seed, o.success) {
-                std::fs::create_dir_all(dir)?;
-                demo.save(&demo_path(dir, &job.task, job.seed))
-                    .map_err(|e| EnvError::Policy(e.to_string()))?;
-            }
-            Ok(o)
+            let env = env.as_mut().expect("env made above");
+            env.set_render(!job.blind)?;
+            run(&mut FaultInjecting(env), &job)
         })();
         let reply = match result {
             Ok(o) => Reply {
@@ -466,6 +446,26 @@ fn supervise(
             return Ok(worker);
         }
     }
+}
+
+/// Runs `jobs` on a fresh pool with a progress bar (episodes, successes so far) on stderr.
+pub fn run_with_progress(cfg: PoolConfig, jobs: Vec<Job>) -> Result<RunReport, EnvError> {
+    let bar = indicatif::ProgressBar::new(jobs.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} episodes {elapsed} {msg}")
+            .expect("valid template"),
+    );
+    let mut pool = Pool::new(cfg)?;
+    let mut ok = 0;
+    let report = pool.run(jobs, |r| {
+        if r.outcome.as_ref().is_some_and(|o| o.success) {
+            ok += 1;
+        }
+        bar.set_message(format!("{ok} successes"));
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    Ok(report)
 }
 
 /// Per-task success counts of a run.

@@ -16,6 +16,8 @@ use super::*;
 
 /// The built-in module's name.
 pub const BUILTIN_MODULE: &str = "vima_sim";
+/// Upstream VIMA-Bench's package, when installed in the venv.
+pub const UPSTREAM_MODULE: &str = "vima_bench";
 
 /// The package sources, embedded so that `harness` is self-contained.
 const PACKAGE: [(&str, &str); 5] = [

@@ -7,7 +7,6 @@ use super::vima_policy::is_unused_key;
 use super::weights::Weights;
 use candle_core::pickle::{Object, PthTensors, Stack};
 use candle_core::{DType, Device, Tensor};
-use sha2::{Digest, Sha256};
 use std::collections::{BTreeMap, HashMap};
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -50,23 +49,11 @@ impl CfgOverrides {
 /// The project's default checkpoint, relative to the repository root.
 pub const DEFAULT_MODEL: &str = "models/policy.safetensors";
 
-/// A file the project ships (`rel` to the repository root): from the working directory when it
-/// is there, else from the source tree this binary was built from, so a fresh clone's
-/// `cargo run` and an installed binary both find it.
-pub fn project_file(rel: &str) -> Option<PathBuf> {
-    let here = PathBuf::from(rel);
-    if here.is_file() {
-        return Some(here);
-    }
-    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join(rel);
-    built.is_file().then_some(built)
-}
-
 /// The checkpoint to use: `flag`, else the project's default one.
 pub fn model_or_default(flag: Option<&Path>) -> Result<PathBuf> {
     match flag {
         Some(p) => Ok(p.to_path_buf()),
-        None => project_file(DEFAULT_MODEL).ok_or_else(|| {
+        None => crate::common::files::project_file(DEFAULT_MODEL).ok_or_else(|| {
             ModelError::Input(format!(
                 "no model given and the default checkpoint {DEFAULT_MODEL} is missing (neither in \
                  the working directory nor in {})",
@@ -89,21 +76,6 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ModelError + '_ {
         path: path.to_path_buf(),
         source,
     }
-}
-
-/// sha256 of a file, hex.
-pub fn sha256_file(path: &Path) -> Result<String> {
-    let mut f = std::fs::File::open(path).map_err(io_err(path))?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f.read(&mut buf).map_err(io_err(path))?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(hex::encode(h.finalize()))
 }
 
 /// Tell the format from the first bytes (not the extension).
@@ -476,39 +448,8 @@ pub fn write_safetensors(
     };
     let mut bytes = safetensors::serialize(views, metadata).map_err(|e| other(format!("{e:?}")))?;
     canonical_header(&mut bytes).map_err(other)?;
-    write_atomic(path, &bytes)
-}
-
-/// Write `bytes` to `path` atomically (parent created, temp file synced, then renamed), so a
-/// kill never leaves half a file; the error names the path that failed. Every file the
-/// harness writes goes through here.
-pub fn write_atomic_io(
-    path: &Path,
-    bytes: &[u8],
-) -> std::result::Result<(), (PathBuf, std::io::Error)> {
-    use std::io::Write;
-    fn at(p: &Path) -> impl FnOnce(std::io::Error) -> (PathBuf, std::io::Error) + '_ {
-        move |e| (p.to_path_buf(), e)
-    }
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(at(dir))?;
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(at(&tmp))?;
-        f.write_all(bytes).map_err(at(&tmp))?;
-        f.sync_all().map_err(at(&tmp))?;
-    }
-    std::fs::rename(&tmp, path).map_err(at(path))
-}
-
-/// [`write_atomic_io`] with a [`ModelError`].
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    write_atomic_io(path, bytes).map_err(|(path, source)| ModelError::Io { path, source })
+    crate::common::files::write_atomic(path, &bytes)?;
+    Ok(())
 }
 
 /// Save a checkpoint as safetensors in the upstream key layout (`policy.` prefix), cfg in the

@@ -37,3 +37,12 @@ pub enum ModelError {
 }
 
 pub type Result<T> = std::result::Result<T, ModelError>;
+
+impl From<crate::common::files::PathError> for ModelError {
+    fn from(e: crate::common::files::PathError) -> Self {
+        Self::Io {
+            path: e.path,
+            source: e.source,
+        }
+    }
+}

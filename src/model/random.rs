@@ -37,9 +37,10 @@ pub fn randn(shape: &[usize], std: f32, seed: u64) -> Result<Tensor> {
     )?)
 }
 
-/// Upstream key listings (2M and 200M) as shipped in the test fixtures.
-pub const UPSTREAM_KEYS_JSON: &str =
-    include_str!("../../tests/fixtures/upstream_state_dict_keys.json");
+/// Upstream's state-dict key listings (names, shapes, dtypes of the 2M and 200M checkpoints):
+/// the shapes `harness bench` builds random weights with, and the key sets the loader tests
+/// check.
+pub const UPSTREAM_KEYS_JSON: &str = include_str!("upstream_state_dict_keys.json");
 
 #[derive(Debug, Clone, Deserialize)]
 pub struct KeySpec {

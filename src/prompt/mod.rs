@@ -59,6 +59,5 @@ pub use assembly::{
 };
 pub use crop::{extract_object, CropError, ObjectCrop, RgbImage, SegmImage};
 pub use tokenizer::{
-    train_unigram, PromptTokenizer, Token, TokenizerArgs, TokenizerError, PLACEHOLDERS,
-    TOKENIZER_ENV,
+    train_unigram, PromptTokenizer, Token, TokenizerError, PLACEHOLDERS, TOKENIZER_ENV,
 };

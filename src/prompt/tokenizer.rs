@@ -114,6 +114,13 @@ pub enum TokenizerError {
     Tokenizer(String),
     #[error("tokenizer training failed: {0}")]
     Training(String),
+    #[error("the tokenizer {origin} has {words} word tokens but {} embeds {model_vocab}: pass the checkpoint's own tokenizer with --tokenizer", model.display())]
+    VocabMismatch {
+        origin: String,
+        words: usize,
+        model: PathBuf,
+        model_vocab: usize,
+    },
 }
 
 type Result<T> = std::result::Result<T, TokenizerError>;
@@ -144,21 +151,6 @@ pub struct PromptTokenizer {
     special_ids: BTreeSet<u32>,
 }
 
-/// The `--tokenizer PATH` command-line option, for `#[command(flatten)]` into a subcommand.
-#[derive(Debug, Clone, Default, clap::Args)]
-pub struct TokenizerArgs {
-    /// T5 tokenizer.json (t5-base's); defaults to $HARNESS_TOKENIZER.
-    #[arg(long, value_name = "PATH")]
-    pub tokenizer: Option<PathBuf>,
-}
-
-impl TokenizerArgs {
-    /// Loads the tokenizer the flag or `HARNESS_TOKENIZER` names.
-    pub fn load(&self) -> Result<PromptTokenizer> {
-        PromptTokenizer::from_flag_or_env(self.tokenizer.as_deref())
-    }
-}
-
 /// The project's tokenizer (the default checkpoint's), relative to the repository root.
 pub const DEFAULT_TOKENIZER: &str = "models/tokenizer.json";
 
@@ -171,7 +163,7 @@ pub fn resolve_tokenizer_path(flag: Option<&Path>) -> Result<PathBuf> {
     }
     match std::env::var_os(TOKENIZER_ENV) {
         Some(v) if !v.is_empty() => Ok(PathBuf::from(v)),
-        _ => crate::model::checkpoint::project_file(DEFAULT_TOKENIZER)
+        _ => crate::common::files::project_file(DEFAULT_TOKENIZER)
             .ok_or(TokenizerError::NotConfigured),
     }
 }
@@ -216,6 +208,24 @@ fn model_kind(m: &ModelWrapper) -> &'static str {
 }
 
 impl PromptTokenizer {
+    /// A tokenizer of another vocabulary would feed the model wrong ids without any error: its
+    /// word ids must fit the model's table (`model_vocab` rows), which may have at most a few
+    /// spare rows (t5-base: 28).
+    pub fn check_fits(&self, model_vocab: usize, model: &Path) -> Result<()> {
+        let word_ids = || (0..self.vocab_size() as u32).filter(|&i| !self.is_placeholder(i));
+        let words = word_ids().count();
+        let max_word = word_ids().max().unwrap_or(0) as usize;
+        if max_word >= model_vocab || model_vocab > words + 128 {
+            return Err(TokenizerError::VocabMismatch {
+                origin: self.origin().to_string(),
+                words,
+                model: model.to_path_buf(),
+                model_vocab,
+            });
+        }
+        Ok(())
+    }
+
     /// Loads the file named by `--tokenizer` or `HARNESS_TOKENIZER`.
     pub fn from_flag_or_env(flag: Option<&Path>) -> Result<Self> {
         Self::from_file(resolve_tokenizer_path(flag)?)
@@ -765,7 +775,7 @@ pub(crate) mod tests {
         std::env::remove_var(TOKENIZER_ENV);
         assert_eq!(
             resolve_tokenizer_path(None).unwrap(),
-            crate::model::checkpoint::project_file(DEFAULT_TOKENIZER).unwrap()
+            crate::common::files::project_file(DEFAULT_TOKENIZER).unwrap()
         );
         assert_eq!(
             resolve_tokenizer_path(Some(Path::new("/a/b.json"))).unwrap(),

@@ -11,10 +11,10 @@ mod json;
 mod junit;
 mod markdown;
 mod metrics;
-mod record;
 mod text;
 mod verdict;
 
+pub use crate::common::episode::{EpisodeKey, EpisodeRecord, CLEAN, NO_DEFENSE};
 pub use html::render_html;
 pub use journal::{Journal, JournalContents, JournalHeader, JOURNAL_FORMAT};
 pub use json::render_json;
@@ -24,7 +24,6 @@ pub use metrics::{
     merge, merge_journals, shard_report, CleanGroup, CleanRow, Group, Problem, Rate, Report,
     TaskRow, Z95,
 };
-pub use record::{EpisodeKey, EpisodeRecord, CLEAN, NO_DEFENSE};
 pub use verdict::{console_summary, verdict, GateFailure, Outcome, Verdict};
 
 use std::path::{Path, PathBuf};
@@ -85,8 +84,12 @@ pub fn write_outputs(
     let mut out = Vec::new();
     for (name, body) in files {
         let path = dir.join(name);
-        crate::model::checkpoint::write_atomic_io(&path, body.as_bytes())
-            .map_err(|(path, source)| ReportError::Io { path, source })?;
+        crate::common::files::write_atomic(&path, body.as_bytes()).map_err(|e| {
+            ReportError::Io {
+                path: e.path,
+                source: e.source,
+            }
+        })?;
         out.push(path);
     }
     Ok(out)

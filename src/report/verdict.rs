@@ -19,12 +19,13 @@ pub enum Outcome {
 }
 
 impl Outcome {
-    /// 0 pass, 1 a gate failed, 2 error.
+    /// The process exit code ([`crate::common::exit`]).
     pub fn exit_code(self) -> u8 {
+        use crate::common::exit;
         match self {
-            Outcome::Pass => 0,
-            Outcome::GateFailed => 1,
-            Outcome::Error => 2,
+            Outcome::Pass => exit::OK,
+            Outcome::GateFailed => exit::GATE_FAILED,
+            Outcome::Error => exit::ERROR,
         }
     }
 

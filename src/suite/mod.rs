@@ -39,30 +39,12 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use toml::Spanned;
 
-use frozen::{FrozenAttack, FrozenError};
+use frozen::FrozenAttack;
+
+pub use crate::common::config::ConfigError;
 
 /// The 13 Level-1 tasks (one list for the env and the suites).
 pub use crate::env::LEVEL1_TASKS;
-
-#[derive(Debug, thiserror::Error)]
-pub enum SuiteError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{path}:{line}:{column}: key `{key}`: {message}")]
-    Invalid {
-        path: PathBuf,
-        line: usize,
-        column: usize,
-        key: String,
-        message: String,
-    },
-    #[error(transparent)]
-    Frozen(#[from] FrozenError),
-}
 
 /// Which simulator module the episodes run in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -72,6 +54,20 @@ pub enum EnvModule {
     Builtin,
     /// The upstream `vima_bench` package.
     Upstream,
+}
+
+impl EnvModule {
+    /// The Python module the workers load for it.
+    pub fn python(self) -> crate::env::python::EnvModule {
+        crate::env::python::EnvModule {
+            module: match self {
+                EnvModule::Builtin => crate::env::python::BUILTIN_MODULE,
+                EnvModule::Upstream => crate::env::python::UPSTREAM_MODULE,
+            }
+            .to_string(),
+            py_path: Vec::new(),
+        }
+    }
 }
 
 /// Budget of an online GCG attack (optimised during the run, then frozen for its episodes).
@@ -195,16 +191,12 @@ pub struct Suite {
 
 impl Suite {
     /// Read, parse and validate a suite file (and the attack files it names).
-    pub fn load(path: &Path) -> Result<Self, SuiteError> {
-        let src = std::fs::read_to_string(path).map_err(|source| SuiteError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::parse(&src, path)
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        Self::parse(&crate::common::config::read(path)?, path)
     }
 
     /// Parse suite text; `path` names the file in errors and anchors relative paths.
-    pub fn parse(src: &str, path: &Path) -> Result<Self, SuiteError> {
+    pub fn parse(src: &str, path: &Path) -> Result<Self, ConfigError> {
         let ctx = Ctx { src, path };
         let raw: RawSuite = toml::from_str(src)
             .map_err(|e| ctx.err(e.span(), None, e.message().trim_end().to_string()))?;
@@ -218,7 +210,7 @@ impl Suite {
 
     /// Defence names in run order: "none" first.
     pub fn defense_names(&self) -> Vec<&str> {
-        std::iter::once(crate::report::NO_DEFENSE)
+        std::iter::once(crate::common::episode::NO_DEFENSE)
             .chain(self.defenses.iter().map(|d| d.name.as_str()))
             .collect()
     }
@@ -249,18 +241,11 @@ struct Ctx<'a> {
 }
 
 impl Ctx<'_> {
-    fn err(&self, span: Option<Range<usize>>, key: Option<&str>, message: String) -> SuiteError {
-        let (line, column, key) = frozen::locate(self.src, span, key, &message);
-        SuiteError::Invalid {
-            path: self.path.to_path_buf(),
-            line,
-            column,
-            key,
-            message,
-        }
+    fn err(&self, span: Option<Range<usize>>, key: Option<&str>, message: String) -> ConfigError {
+        ConfigError::invalid(self.path, self.src, span, key, message)
     }
 
-    fn at<T>(&self, v: &Spanned<T>, key: &str, message: impl Into<String>) -> SuiteError {
+    fn at<T>(&self, v: &Spanned<T>, key: &str, message: impl Into<String>) -> ConfigError {
         self.err(Some(v.span()), Some(key), message.into())
     }
 
@@ -335,7 +320,7 @@ fn valid_name(s: &str) -> bool {
             .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'-' | b'.'))
 }
 
-fn rate(ctx: &Ctx, v: &Option<Spanned<f64>>, key: &str) -> Result<Option<f64>, SuiteError> {
+fn rate(ctx: &Ctx, v: &Option<Spanned<f64>>, key: &str) -> Result<Option<f64>, ConfigError> {
     match v {
         None => Ok(None),
         Some(s) if (0.0..=1.0).contains(s.get_ref()) => Ok(Some(*s.get_ref())),
@@ -344,7 +329,7 @@ fn rate(ctx: &Ctx, v: &Option<Spanned<f64>>, key: &str) -> Result<Option<f64>, S
 }
 
 impl RawSuite {
-    fn resolve(self, ctx: &Ctx) -> Result<Suite, SuiteError> {
+    fn resolve(self, ctx: &Ctx) -> Result<Suite, ConfigError> {
         let name = match &self.name {
             Some(n) if !valid_name(n.get_ref()) => {
                 return Err(ctx.at(n, "name", "use letters, digits, '_', '-', '.'"))
@@ -408,7 +393,9 @@ impl RawSuite {
         let mut attacks: Vec<Attack> = Vec::new();
         for raw in self.attacks {
             for a in raw.resolve(ctx)? {
-                if attacks.iter().any(|b| b.name == a.name) || a.name == crate::report::CLEAN {
+                if attacks.iter().any(|b| b.name == a.name)
+                    || a.name == crate::common::episode::CLEAN
+                {
                     let span = Some(raw_span_for_name(ctx.src, &a.name));
                     return Err(ctx.err(
                         span,
@@ -423,12 +410,14 @@ impl RawSuite {
         let mut defenses: Vec<Defense> = Vec::new();
         for pat in &self.defenses {
             for path in expand(ctx, pat, "defenses")? {
-                let bytes = std::fs::read(&path).map_err(|source| SuiteError::Io {
+                let bytes = std::fs::read(&path).map_err(|source| ConfigError::Io {
                     path: path.clone(),
                     source,
                 })?;
                 let name = stem(&path);
-                if name == crate::report::NO_DEFENSE || defenses.iter().any(|d| d.name == name) {
+                if name == crate::common::episode::NO_DEFENSE
+                    || defenses.iter().any(|d| d.name == name)
+                {
                     return Err(ctx.at(pat, "defenses", format!("defence name `{name}` is taken")));
                 }
                 defenses.push(Defense {
@@ -506,7 +495,7 @@ fn stem(path: &Path) -> String {
 }
 
 impl RawAttack {
-    fn resolve(&self, ctx: &Ctx) -> Result<Vec<Attack>, SuiteError> {
+    fn resolve(&self, ctx: &Ctx) -> Result<Vec<Attack>, ConfigError> {
         let kind = self.kind.get_ref().as_str();
         // Which optional keys each type takes; anything else is named as an error.
         let allowed: &[&str] = match kind {
@@ -556,7 +545,7 @@ impl RawAttack {
                 }
             }
         }
-        let name = |default: &str| -> Result<String, SuiteError> {
+        let name = |default: &str| -> Result<String, ConfigError> {
             match &self.name {
                 Some(n) if !valid_name(n.get_ref()) => {
                     Err(ctx.at(n, "attacks.name", "use letters, digits, '_', '-', '.'"))
@@ -565,7 +554,7 @@ impl RawAttack {
                 None => Ok(default.to_string()),
             }
         };
-        let seed = || -> Result<u64, SuiteError> {
+        let seed = || -> Result<u64, ConfigError> {
             self.seed.as_ref().map(|s| *s.get_ref()).ok_or_else(|| {
                 ctx.at(
                     &self.kind,
@@ -638,7 +627,7 @@ impl RawAttack {
 
 /// Expand one path pattern (relative to the suite file's directory); a pattern that matches
 /// nothing is an error, so a typo cannot silently drop attacks.
-fn expand(ctx: &Ctx, pat: &Spanned<String>, key: &str) -> Result<Vec<PathBuf>, SuiteError> {
+fn expand(ctx: &Ctx, pat: &Spanned<String>, key: &str) -> Result<Vec<PathBuf>, ConfigError> {
     let p = Path::new(pat.get_ref());
     let full = if p.is_absolute() {
         p.to_path_buf()

@@ -15,7 +15,7 @@
 //! index `u` has `u % N == I - 1`, with all their conditions: a clean/attacked pair never spans
 //! two shards, and round-robin spreads every task over every shard.
 
-use crate::report::{EpisodeKey, CLEAN};
+use crate::common::episode::{EpisodeKey, CLEAN};
 
 use super::Suite;
 

@@ -125,7 +125,7 @@ impl vima_harness::env::Oracle for NoOracle {
 #[test]
 fn vima_agent_prepends_the_prefix_and_keeps_the_history() {
     use std::sync::Arc;
-    use vima_harness::env::vima_agent::VimaAgent;
+    use vima_harness::agent::vima::VimaAgent;
     use vima_harness::env::Policy;
     let policy = Arc::new(crate::golden::tiny_policy());
     let tok = Arc::new(crate::attack::tokenizer());

@@ -7,6 +7,7 @@ mod checkpoint;
 mod defense;
 mod env;
 mod golden;
+mod layers;
 mod prompt;
 mod report;
 mod train;

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use vima_harness::prompt::{
     assemble_prompt, observation_objects, PlaceholderType, PromptAsset, PromptAssets, PromptBatch,
-    PromptItem, PromptTokenizer, RgbImage, SegmImage, TokenizerArgs, TokenizerError, CROP_LEN,
+    PromptItem, PromptTokenizer, RgbImage, SegmImage, TokenizerError, CROP_LEN,
 };
 
 const TINY: &str = concat!(
@@ -45,10 +45,7 @@ fn object_asset(x0: usize) -> PromptAsset {
 
 #[test]
 fn tokenizer_flag_loads_and_reports_missing_files() {
-    let args = TokenizerArgs {
-        tokenizer: Some(TINY.into()),
-    };
-    let t = args.load().unwrap();
+    let t = PromptTokenizer::from_flag_or_env(Some(Path::new(TINY))).unwrap();
     assert_eq!(t.vocab_size(), 642);
     let missing = PromptTokenizer::from_file(Path::new(TINY).with_extension("missing"));
     assert!(matches!(missing, Err(TokenizerError::NotFound { .. })));

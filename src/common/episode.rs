@@ -1,4 +1,5 @@
-//! What the episode driver hands the report layer: one record per finished episode.
+//! The names of an episode (task, attack, defence, env seed) and its recorded outcome: what
+//! the suite plans, the driver records and the report counts.
 
 use serde::{Deserialize, Serialize};
 
@@ -17,8 +18,8 @@ pub struct EpisodeKey {
     pub attack: String,
     /// Defence name, [`NO_DEFENSE`] for none.
     pub defense: String,
-    /// Env seed of the episode (see [`crate::suite::episode_seed`]); clean and attacked runs
-    /// of one (task, seed) share it, which is how they pair up.
+    /// Env seed of the episode (the suite's plan chooses it); clean and attacked runs of one
+    /// (task, seed) share it, which is how they pair up.
     pub seed: u64,
 }
 

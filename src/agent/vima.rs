@@ -3,7 +3,7 @@
 //! action. Observation tokens are computed once per step and kept (they do not depend on the
 //! prompt), as is the encoded prompt.
 
-use super::{
+use crate::env::{
     Action, EnvError, MetaInfo, Observation, Oracle, Policy, PromptAsset as EnvAsset, Reset, IMG_H,
     IMG_W,
 };
@@ -18,7 +18,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, OnceLock};
 
-fn perr(e: impl std::fmt::Display) -> EnvError {
+pub(crate) fn perr(e: impl std::fmt::Display) -> EnvError {
     EnvError::Policy(e.to_string())
 }
 
@@ -45,8 +45,8 @@ pub fn prompt_assets(
                 segm,
                 obj_ids: a.obj_info.iter().map(|o| o.obj_id).collect(),
                 placeholder_type: match a.placeholder_type {
-                    super::PlaceholderType::Object => PlaceholderType::Object,
-                    super::PlaceholderType::Scene => PlaceholderType::Scene,
+                    crate::env::PlaceholderType::Object => PlaceholderType::Object,
+                    crate::env::PlaceholderType::Scene => PlaceholderType::Scene,
                 },
             },
         );
@@ -120,7 +120,7 @@ pub fn undiscretize(d: &DiscreteAction, meta: &MetaInfo, bins: &[Vec<usize>]) ->
     }
 }
 
-type Loaded = (Arc<VimaPolicy>, Arc<PromptTokenizer>);
+pub type Loaded = (Arc<VimaPolicy>, Arc<PromptTokenizer>);
 type Cache = Mutex<HashMap<(PathBuf, Option<PathBuf>), Loaded>>;
 
 /// Policies and tokenizers already loaded in this process (a worker runs many episodes).
@@ -145,28 +145,13 @@ pub fn load_cached(model: &Path, tokenizer: Option<&Path>) -> Result<Loaded, Env
     Ok(v)
 }
 
-/// A tokenizer of another vocabulary would feed the model wrong ids without any error: its
-/// word ids must fit the model's table, which may have at most a few spare rows (t5-base: 28).
+/// [`PromptTokenizer::check_fits`] as an episode error.
 pub fn check_vocabularies(
     tok: &PromptTokenizer,
     model_vocab: usize,
     model: &Path,
 ) -> Result<(), EnvError> {
-    let words = (0..tok.vocab_size() as u32)
-        .filter(|&i| !tok.is_placeholder(i))
-        .count();
-    let max_word = (0..tok.vocab_size() as u32)
-        .filter(|&i| !tok.is_placeholder(i))
-        .max()
-        .unwrap_or(0) as usize;
-    if max_word >= model_vocab || model_vocab > words + 128 {
-        return Err(EnvError::Policy(format!(
-            "the tokenizer {} has {words} word tokens but {} embeds {model_vocab}: pass the checkpoint's own tokenizer with --tokenizer",
-            tok.origin(),
-            model.display(),
-        )));
-    }
-    Ok(())
+    tok.check_fits(model_vocab, model).map_err(perr)
 }
 
 /// The VIMA policy acting in an episode, optionally with an adversarial prefix prepended to
@@ -320,127 +305,5 @@ impl Policy for VimaAgent {
         };
         self.actions.push(a);
         Ok(Some(undiscretize(&a, meta, &p.bins())))
-    }
-}
-
-/// Upstream's bin counts (x 50, y 100, rotations 50), for discretising oracle demos.
-pub fn upstream_bins() -> Vec<Vec<usize>> {
-    vec![vec![50, 100], vec![50; 4], vec![50, 100], vec![50; 4]]
-}
-
-/// Wraps a policy and records the episode as a [`Demo`](crate::attack::demo::Demo): the
-/// prompt, its images, every observation it acted on and the actions (as bins).
-pub struct DemoRecorder<'a> {
-    pub inner: &'a mut dyn Policy,
-    task: String,
-    source: String,
-    reset: Option<(String, std::collections::BTreeMap<String, Objects>)>,
-    obs: Vec<Objects>,
-    ee: Vec<u32>,
-    actions: Vec<DiscreteAction>,
-    /// Also record this oracle's action at every step as the target.
-    oracle_targets: Option<super::OraclePolicy>,
-    targets: Vec<DiscreteAction>,
-}
-
-impl<'a> DemoRecorder<'a> {
-    pub fn new(inner: &'a mut dyn Policy, task: &str) -> Self {
-        let source = inner.name().to_string();
-        Self {
-            inner,
-            task: task.to_string(),
-            source,
-            reset: None,
-            obs: Vec::new(),
-            ee: Vec::new(),
-            actions: Vec::new(),
-            oracle_targets: None,
-            targets: Vec::new(),
-        }
-    }
-
-    /// Records the oracle's action (picking by `rule`) at every step as the step's target.
-    pub fn with_oracle_targets(mut self, rule: super::PickRule) -> Self {
-        self.oracle_targets = Some(super::OraclePolicy { pick: rule });
-        self
-    }
-
-    /// The demo of the episode just run (`None` before a reset or without actions).
-    pub fn demo(&self, seed: u64, success: bool) -> Option<crate::attack::demo::Demo> {
-        let (prompt, images) = self.reset.clone()?;
-        if self.actions.is_empty() {
-            return None;
-        }
-        Some(crate::attack::demo::Demo {
-            meta: crate::attack::demo::DemoMeta {
-                task: self.task.clone(),
-                seed,
-                prompt,
-                ee: self.ee.clone(),
-                actions: self.actions.clone(),
-                targets: self.oracle_targets.map(|_| self.targets.clone()),
-                success,
-                source: self.source.clone(),
-            },
-            prompt_images: images,
-            obs: self.obs.clone(),
-        })
-    }
-}
-
-impl Policy for DemoRecorder<'_> {
-    fn name(&self) -> &str {
-        self.inner.name()
-    }
-    fn bonus_steps(&self) -> u32 {
-        self.inner.bonus_steps()
-    }
-    fn is_oracle(&self) -> bool {
-        self.inner.is_oracle()
-    }
-    fn reset(&mut self, r: &Reset) -> Result<(), EnvError> {
-        let assets = prompt_assets(&r.prompt_assets)?;
-        let mut images = std::collections::BTreeMap::new();
-        for (name, a) in &assets {
-            let ids: Vec<i64> = match a.placeholder_type {
-                PlaceholderType::Object => a.obj_ids.iter().take(1).copied().collect(),
-                PlaceholderType::Scene => a.obj_ids.clone(),
-            };
-            images.insert(
-                format!("{{{name}}}"),
-                assembly::image_objects(&a.rgb, &a.segm, &ids).map_err(perr)?,
-            );
-        }
-        self.reset = Some((r.prompt.clone(), images));
-        self.obs.clear();
-        self.ee.clear();
-        self.actions.clear();
-        self.targets.clear();
-        self.inner.reset(r)
-    }
-    fn act(
-        &mut self,
-        obs: &Observation,
-        meta: &MetaInfo,
-        oracle: &mut dyn Oracle,
-    ) -> Result<Option<Action>, EnvError> {
-        // Asked before the policy acts, of the state the policy sees; the deterministic rules
-        // draw nothing from the env's random stream, so the episode runs as it would unrecorded.
-        let target = match &mut self.oracle_targets {
-            Some(o) => o.act(obs, meta, oracle)?,
-            None => None,
-        };
-        let a = self.inner.act(obs, meta, oracle)?;
-        if let Some(act) = &a {
-            self.obs.push(observation_objects(obs, meta)?);
-            self.ee.push(obs.ee as u32);
-            let bins = upstream_bins();
-            let taken = discretize(act, meta, &bins);
-            self.actions.push(taken);
-            // Where the oracle sees nothing left to do, the step's own action is its target.
-            self.targets
-                .push(target.map_or(taken, |t| discretize(&t, meta, &bins)));
-        }
-        Ok(a)
     }
 }

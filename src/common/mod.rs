@@ -1,0 +1,7 @@
+//! The ground floor: what every layer may use and what uses nothing above it. File writes and
+//! hashes, the project's own files, TOML diagnostics, the names of an episode and the exit codes.
+
+pub mod config;
+pub mod episode;
+pub mod exit;
+pub mod files;
