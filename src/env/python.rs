@@ -19,14 +19,9 @@ pub const BUILTIN_MODULE: &str = "vima_sim";
 /// Upstream VIMA-Bench's package, when installed in the venv.
 pub const UPSTREAM_MODULE: &str = "vima_bench";
 
-/// The package sources, embedded so that `harness` is self-contained.
-const PACKAGE: [(&str, &str); 5] = [
-    ("__init__.py", include_str!("python/vima_sim/__init__.py")),
-    ("core.py", include_str!("python/vima_sim/core.py")),
-    ("tasks.py", include_str!("python/vima_sim/tasks.py")),
-    ("assets.py", include_str!("python/vima_sim/assets.py")),
-    ("level1.json", include_str!("python/vima_sim/level1.json")),
-];
+// The package sources, embedded so that `harness` is self-contained: `PACKAGE`, listed by
+// build.rs from `src/env/python/vima_sim/`.
+include!(concat!(env!("OUT_DIR"), "/vima_sim_files.rs"));
 
 /// Packages the venv must provide.
 const REQUIREMENTS: [&str; 2] = ["pybullet", "numpy"];
@@ -182,7 +177,11 @@ fn write_package(venv: &Path) -> Result<PathBuf, EnvError> {
             .join(format!("tmp-{tag}-{}", std::process::id()));
         std::fs::create_dir_all(&tmp)?;
         for (name, src) in PACKAGE {
-            std::fs::write(tmp.join(name), src)?;
+            let file = tmp.join(name);
+            if let Some(dir) = file.parent() {
+                std::fs::create_dir_all(dir)?;
+            }
+            std::fs::write(file, src)?;
         }
         std::fs::write(tmp.join(READY_MARK), tag)?;
         std::fs::create_dir_all(&root)?;

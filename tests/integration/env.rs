@@ -709,3 +709,20 @@ for seed in range(5):
         py.run(code, None, None).expect("sweep failure rules");
     });
 }
+
+#[test]
+fn the_simulators_python_tests_pass() {
+    // Pose sampling, success checks and pick rules, tested in Python (src/env/python/tests).
+    vima_harness::env::python::ensure_venv().expect("venv");
+    let python = vima_harness::env::python::venv_dir().join("bin/python");
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/env/python");
+    let o = Command::new(python)
+        .args(["-m", "unittest", "discover", "-s", "tests"])
+        .current_dir(&dir)
+        .env("PYTHONPATH", &dir)
+        .output()
+        .expect("run python");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("\nOK"), "{err}");
+}

@@ -40,6 +40,11 @@ def yaw_quat(yaw):
     return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
 
 
+def wrap_angle(a):
+    """`a` in [-pi, pi)."""
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
 def quat_yaw(q):
     x, y, z, w = (float(v) for v in q)
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
