@@ -4,7 +4,7 @@ use super::action_embd::ACTION_HEADS;
 use super::error::Result;
 use super::nn::Mlp;
 use super::obj_encoder::load_mlp;
-use super::weights::Weights;
+use super::weights::Scope;
 use candle_core::Tensor;
 
 #[derive(Debug, Clone)]
@@ -15,16 +15,14 @@ pub struct ActionDecoder {
 }
 
 impl ActionDecoder {
-    pub fn load(w: &Weights, embed_dim: usize) -> Result<Self> {
+    /// `w`: the scope `action_decoder`.
+    pub fn load(w: &Scope, embed_dim: usize) -> Result<Self> {
         let mut mlps = Vec::new();
         for (head, dims) in ACTION_HEADS {
+            let head = w.pp("_decoders").pp(head).pp("mlps");
             let mut per = Vec::new();
             for d in 0..dims {
-                per.push(load_mlp(
-                    w,
-                    &format!("action_decoder._decoders.{head}.mlps.{d}"),
-                    embed_dim,
-                )?);
+                per.push(load_mlp(&head.pp(d), embed_dim)?);
             }
             mlps.push(per);
         }

@@ -3,7 +3,7 @@
 use super::error::Result;
 use super::nn::{Linear, Mlp};
 use super::obj_encoder::load_mlp;
-use super::weights::Weights;
+use super::weights::Scope;
 use candle_core::Tensor;
 
 /// Action heads in sorted order, with their number of dims.
@@ -22,28 +22,22 @@ pub struct ActionEmbedding {
 }
 
 impl ActionEmbedding {
-    pub fn load(w: &Weights, embed_dim: usize) -> Result<Self> {
+    /// `w`: the scope `action_encoder`.
+    pub fn load(w: &Scope, embed_dim: usize) -> Result<Self> {
         let mut embed = Vec::new();
         let mut cat = 0;
         for (head, dims) in ACTION_HEADS {
-            let mlp = load_mlp(
-                w,
-                &format!("action_encoder._embed_dict.{head}._layer"),
-                dims,
-            )?;
+            let mlp = load_mlp(&w.pp("_embed_dict").pp(head).pp("_layer"), dims)?;
             cat += mlp.layers.last().map(|l| l.out_dim()).unwrap_or(0);
             embed.push(mlp);
         }
-        let k = "action_encoder._post_layer";
-        let post_layer = if w.contains(&format!("{k}.weight")) {
-            Some(Linear::from_torch(
-                w.get(&format!("{k}.weight"), &[embed_dim, cat])?,
-                Some(w.get(&format!("{k}.bias"), &[embed_dim])?),
-            )?)
+        let post = w.pp("_post_layer");
+        let post_layer = if post.contains("weight") {
+            Some(post.linear(embed_dim, cat)?)
         } else if cat == embed_dim {
             None
         } else {
-            return Err(super::error::ModelError::MissingKey(format!("{k}.weight")));
+            return Err(super::error::ModelError::MissingKey(post.key("weight")));
         };
         Ok(Self {
             embed,

@@ -4,34 +4,30 @@
 use super::error::Result;
 use super::nn::{Linear, Mlp};
 use super::vit::Vit;
-use super::weights::Weights;
+use super::weights::Scope;
 use crate::prompt::VIEWS;
 use candle_core::{DType, Tensor};
 
 /// bbox `[x_center, y_center, h, w]` is divided by the image's `[W, H, H, W]`.
 pub const BBOX_SCALE: [f32; 4] = [256.0, 128.0, 128.0, 256.0];
 
-/// Load an MLP of Linear layers at Sequential indices 0, 3, 6, ... (ReLU and identity between).
-pub fn load_mlp(w: &Weights, p: &str, in_dim: usize) -> Result<Mlp> {
+/// Load an MLP of Linear layers at Sequential indices 0, 3, 6, ... (ReLU and identity between)
+/// from the scope of the `nn.Sequential`.
+pub fn load_mlp(w: &Scope, in_dim: usize) -> Result<Mlp> {
     let n = (0..)
-        .take_while(|i| w.contains(&format!("{p}.{}.weight", 3 * i)))
+        .take_while(|i| w.contains(&format!("{}.weight", 3 * i)))
         .count();
     let mut layers = Vec::with_capacity(n);
     let mut d = in_dim;
     for i in 0..n {
-        let k = format!("{p}.{}", 3 * i);
-        let (_, dims) = w.ranked(&format!("{k}.weight"), 2)?;
+        let k = w.pp(3 * i);
+        let (_, dims) = k.ranked("weight", 2)?;
         let out = dims[0];
-        layers.push(Linear::from_torch(
-            w.get(&format!("{k}.weight"), &[out, d])?,
-            Some(w.get(&format!("{k}.bias"), &[out])?),
-        )?);
+        layers.push(k.linear(out, d)?);
         d = out;
     }
     if layers.is_empty() {
-        return Err(super::error::ModelError::MissingKey(format!(
-            "{p}.0.weight"
-        )));
+        return Err(super::error::ModelError::MissingKey(w.key("0.weight")));
     }
     Ok(Mlp { layers })
 }
@@ -46,22 +42,23 @@ pub struct ObjEncoder {
 }
 
 impl ObjEncoder {
+    /// `w`: the scope `obj_encoder`.
     pub fn load(
-        w: &Weights,
+        w: &Scope,
         embed_dim: usize,
         vit_heads: impl Fn(usize) -> Result<usize>,
     ) -> Result<Self> {
-        let vit = Vit::load(w, "obj_encoder.cropped_img_encoder.vit", vit_heads)?;
+        let vit = Vit::load(&w.pp("cropped_img_encoder.vit"), vit_heads)?;
         let mut mlps = Vec::new();
         let mut pre = Vec::new();
         for view in VIEWS {
-            let mlp = load_mlp(w, &format!("obj_encoder.bbox_mlp.{view}"), 4)?;
+            let mlp = load_mlp(&w.pp("bbox_mlp").pp(view), 4)?;
             let cat = vit.config.output_dim + mlp.layers.last().map(|l| l.out_dim()).unwrap_or(0);
-            let k = format!("obj_encoder.pre_transformer_layer.{view}");
-            pre.push(Linear::from_torch(
-                w.get(&format!("{k}.weight"), &[embed_dim, cat])?,
-                Some(w.get(&format!("{k}.bias"), &[embed_dim])?),
-            )?);
+            pre.push(
+                w.pp("pre_transformer_layer")
+                    .pp(view)
+                    .linear(embed_dim, cat)?,
+            );
             mlps.push(mlp);
         }
         let bbox_scale = Tensor::from_slice(&BBOX_SCALE, 4, &candle_core::Device::Cpu)?;

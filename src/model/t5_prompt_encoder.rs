@@ -47,28 +47,29 @@ pub struct T5PromptEncoder {
 }
 
 impl T5PromptEncoder {
+    /// Reads `t5_prompt_encoder.t5.encoder.*` and the policy's `t5_prompt_encoder_post_layer`.
     pub fn load(w: &Weights, embed_dim: usize) -> Result<Self> {
-        let p = "t5_prompt_encoder.t5.encoder";
-        let num_layers = w.count_indexed(&format!("{p}.block."), ".layer.0.SelfAttention.q.weight");
+        let enc = w.pp("t5_prompt_encoder.t5.encoder");
+        let num_layers = enc.count_indexed("block", "layer.0.SelfAttention.q.weight");
         if num_layers == 0 {
-            return Err(ModelError::MissingKey(format!(
-                "{p}.block.0.layer.0.SelfAttention.q.weight"
-            )));
+            return Err(ModelError::MissingKey(
+                enc.key("block.0.layer.0.SelfAttention.q.weight"),
+            ));
         }
-        let rel_key = format!("{p}.block.0.layer.0.SelfAttention.relative_attention_bias.weight");
-        let (rel, rd) = w.ranked(&rel_key, 2)?;
+        let attn0 = enc.pp("block.0.layer.0.SelfAttention");
+        let (rel, rd) = attn0.ranked("relative_attention_bias.weight", 2)?;
         let (num_buckets, num_heads) = (rd[0], rd[1]);
-        let (_, qd) = w.ranked(&format!("{p}.block.0.layer.0.SelfAttention.q.weight"), 2)?;
+        let (_, qd) = attn0.ranked("q.weight", 2)?;
         let (inner, d_model) = (qd[0], qd[1]);
         if num_heads == 0 || inner % num_heads != 0 {
             return Err(ModelError::WrongShape {
-                key: rel_key,
+                key: attn0.key("relative_attention_bias.weight"),
                 expected: format!("(buckets, heads) with heads dividing {inner}"),
                 found: rd,
             });
         }
         let d_kv = inner / num_heads;
-        let (_, wid) = w.ranked(&format!("{p}.block.0.layer.1.DenseReluDense.wi.weight"), 2)?;
+        let (_, wid) = enc.ranked("block.0.layer.1.DenseReluDense.wi.weight", 2)?;
         let d_ff = wid[0];
         let config = T5Config {
             d_model,
@@ -80,43 +81,29 @@ impl T5PromptEncoder {
             relative_attention_max_distance: T5_MAX_DISTANCE,
             layer_norm_epsilon: T5_EPS,
         };
-        let lin = |k: &str, shape: &[usize]| -> Result<Linear> {
-            Ok(Linear::from_torch(w.get(k, shape)?, None)?)
-        };
         let mut blocks = Vec::with_capacity(num_layers);
         for i in 0..num_layers {
-            let b = format!("{p}.block.{i}.layer");
+            let layer = enc.pp("block").pp(i).pp("layer");
+            let (attn, ff) = (layer.pp("0.SelfAttention"), layer.pp("1.DenseReluDense"));
             blocks.push(T5Block {
-                q: lin(&format!("{b}.0.SelfAttention.q.weight"), &[inner, d_model])?,
-                k: lin(&format!("{b}.0.SelfAttention.k.weight"), &[inner, d_model])?,
-                v: lin(&format!("{b}.0.SelfAttention.v.weight"), &[inner, d_model])?,
-                o: lin(&format!("{b}.0.SelfAttention.o.weight"), &[d_model, inner])?,
-                attn_norm: RmsNorm::new(
-                    w.get(&format!("{b}.0.layer_norm.weight"), &[d_model])?,
-                    T5_EPS,
-                ),
-                wi: lin(&format!("{b}.1.DenseReluDense.wi.weight"), &[d_ff, d_model])?,
-                wo: lin(&format!("{b}.1.DenseReluDense.wo.weight"), &[d_model, d_ff])?,
-                ff_norm: RmsNorm::new(
-                    w.get(&format!("{b}.1.layer_norm.weight"), &[d_model])?,
-                    T5_EPS,
-                ),
+                q: attn.pp("q").linear_no_bias(inner, d_model)?,
+                k: attn.pp("k").linear_no_bias(inner, d_model)?,
+                v: attn.pp("v").linear_no_bias(inner, d_model)?,
+                o: attn.pp("o").linear_no_bias(d_model, inner)?,
+                attn_norm: RmsNorm::new(layer.get("0.layer_norm.weight", &[d_model])?, T5_EPS),
+                wi: ff.pp("wi").linear_no_bias(d_ff, d_model)?,
+                wo: ff.pp("wo").linear_no_bias(d_model, d_ff)?,
+                ff_norm: RmsNorm::new(layer.get("1.layer_norm.weight", &[d_model])?, T5_EPS),
             });
         }
-        let final_norm = RmsNorm::new(
-            w.get(&format!("{p}.final_layer_norm.weight"), &[d_model])?,
-            T5_EPS,
-        );
-        let post_key = "t5_prompt_encoder_post_layer.weight";
-        let post_layer = if w.contains(post_key) {
-            Some(Linear::from_torch(
-                w.get(post_key, &[embed_dim, d_model])?,
-                None,
-            )?)
+        let final_norm = RmsNorm::new(enc.get("final_layer_norm.weight", &[d_model])?, T5_EPS);
+        let post = w.pp("t5_prompt_encoder_post_layer");
+        let post_layer = if post.contains("weight") {
+            Some(post.linear_no_bias(embed_dim, d_model)?)
         } else if embed_dim == d_model {
             None
         } else {
-            return Err(ModelError::MissingKey(post_key.into()));
+            return Err(ModelError::MissingKey(post.key("weight")));
         };
         Ok(Self {
             config,

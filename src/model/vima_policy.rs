@@ -212,8 +212,9 @@ impl VimaPolicy {
                 found: wd,
             });
         }
-        let obj_encoder = ObjEncoder::load(w, e, |width| cfg.vit_heads_for(width))?;
-        let prompt_obj_post_layer = load_mlp(w, "prompt_obj_post_layer", e)?;
+        let obj_encoder =
+            ObjEncoder::load(&w.pp("obj_encoder"), e, |width| cfg.vit_heads_for(width))?;
+        let prompt_obj_post_layer = load_mlp(&w.pp("prompt_obj_post_layer"), e)?;
         let out = prompt_obj_post_layer
             .layers
             .last()
@@ -230,14 +231,16 @@ impl VimaPolicy {
             });
         }
         let end_effector_encoder = w.get("end_effector_encoder.weight", &[2, 2])?;
-        let obs_fusion_layer = Linear::from_torch(
-            w.get("obs_fusion_layer.weight", &[e, e + 2])?,
-            Some(w.get("obs_fusion_layer.bias", &[e])?),
+        let obs_fusion_layer = w.pp("obs_fusion_layer").linear(e, e + 2)?;
+        let action_encoder = ActionEmbedding::load(&w.pp("action_encoder"), e)?;
+        let action_decoder = ActionDecoder::load(&w.pp("action_decoder"), e)?;
+        let xattn_gpt = XAttnGpt::load(
+            &w.pp("xattn_gpt"),
+            e,
+            cfg.xf_n_layers,
+            cfg.sattn_n_heads,
+            cfg.xattn_n_heads,
         )?;
-        let action_encoder = ActionEmbedding::load(w, e)?;
-        let action_decoder = ActionDecoder::load(w, e)?;
-        let xattn_gpt =
-            XAttnGpt::load(w, e, cfg.xf_n_layers, cfg.sattn_n_heads, cfg.xattn_n_heads)?;
         w.check_all_taken(&|k| is_buffer_key(k) || is_unused_key(k))?;
         Ok(Self {
             cfg,

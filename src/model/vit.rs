@@ -3,7 +3,7 @@
 
 use super::error::{ModelError, Result};
 use super::nn::{merge_heads, quick_gelu, softmax_last, split_heads, LayerNorm, Linear};
-use super::weights::Weights;
+use super::weights::Scope;
 use candle_core::{DType, Tensor};
 use serde::Serialize;
 
@@ -48,66 +48,53 @@ pub struct Vit {
 }
 
 impl Vit {
-    pub fn load(w: &Weights, p: &str, heads_for: impl Fn(usize) -> Result<usize>) -> Result<Self> {
-        let (conv, cd) = w.ranked(&format!("{p}.conv1.weight"), 4)?;
+    /// `w`: the ViT's scope (`obj_encoder.cropped_img_encoder.vit`).
+    pub fn load(w: &Scope, heads_for: impl Fn(usize) -> Result<usize>) -> Result<Self> {
+        let (conv, cd) = w.ranked("conv1.weight", 4)?;
         let (width, patch_size) = (cd[0], cd[2]);
         if cd[1] != 3 || cd[2] != cd[3] {
             return Err(ModelError::WrongShape {
-                key: format!("{p}.conv1.weight"),
+                key: w.key("conv1.weight"),
                 expected: "(width, 3, p, p)".into(),
                 found: cd,
             });
         }
-        let (pos_embed, pd) = w.ranked(&format!("{p}.pos_embed"), 2)?;
+        let (pos_embed, pd) = w.ranked("pos_embed", 2)?;
         let grid = ((pd[0].saturating_sub(1)) as f64).sqrt() as usize;
         if grid * grid + 1 != pd[0] || pd[1] != width {
             return Err(ModelError::WrongShape {
-                key: format!("{p}.pos_embed"),
+                key: w.key("pos_embed"),
                 expected: format!("(g*g + 1, {width})"),
                 found: pd,
             });
         }
-        let (projection, prd) = w.ranked(&format!("{p}.projection"), 2)?;
+        let (projection, prd) = w.ranked("projection", 2)?;
         if prd[0] != width {
             return Err(ModelError::WrongShape {
-                key: format!("{p}.projection"),
+                key: w.key("projection"),
                 expected: format!("({width}, out)"),
                 found: prd,
             });
         }
-        let layers = w.count_indexed(&format!("{p}.blocks."), ".attn.in_proj_weight");
+        let layers = w.count_indexed("blocks", "attn.in_proj_weight");
         let heads = heads_for(width)?;
-        let ln = |k: &str| -> Result<LayerNorm> {
-            Ok(LayerNorm::new(
-                w.get(&format!("{k}.weight"), &[width])?,
-                w.get(&format!("{k}.bias"), &[width])?,
-                LN_EPS,
-            ))
-        };
+        let ln = |s: &Scope| s.layer_norm(width, LN_EPS);
         let mut blocks = Vec::with_capacity(layers);
         for i in 0..layers {
-            let b = format!("{p}.blocks.{i}");
-            let (_, fd) = w.ranked(&format!("{b}.mlp.c_fc.weight"), 2)?;
+            let b = w.pp("blocks").pp(i);
+            let (_, fd) = b.ranked("mlp.c_fc.weight", 2)?;
             let hidden = fd[0];
+            let attn = b.pp("attn");
             blocks.push(ResidualAttentionBlock {
-                ln_1: ln(&format!("{b}.ln_1"))?,
+                ln_1: ln(&b.pp("ln_1"))?,
                 in_proj: Linear::from_torch(
-                    w.get(&format!("{b}.attn.in_proj_weight"), &[3 * width, width])?,
-                    Some(w.get(&format!("{b}.attn.in_proj_bias"), &[3 * width])?),
+                    attn.get("in_proj_weight", &[3 * width, width])?,
+                    Some(attn.get("in_proj_bias", &[3 * width])?),
                 )?,
-                out_proj: Linear::from_torch(
-                    w.get(&format!("{b}.attn.out_proj.weight"), &[width, width])?,
-                    Some(w.get(&format!("{b}.attn.out_proj.bias"), &[width])?),
-                )?,
-                ln_2: ln(&format!("{b}.ln_2"))?,
-                c_fc: Linear::from_torch(
-                    w.get(&format!("{b}.mlp.c_fc.weight"), &[hidden, width])?,
-                    Some(w.get(&format!("{b}.mlp.c_fc.bias"), &[hidden])?),
-                )?,
-                c_proj: Linear::from_torch(
-                    w.get(&format!("{b}.mlp.c_proj.weight"), &[width, hidden])?,
-                    Some(w.get(&format!("{b}.mlp.c_proj.bias"), &[width])?),
-                )?,
+                out_proj: attn.pp("out_proj").linear(width, width)?,
+                ln_2: ln(&b.pp("ln_2"))?,
+                c_fc: b.pp("mlp.c_fc").linear(hidden, width)?,
+                c_proj: b.pp("mlp.c_proj").linear(width, hidden)?,
             });
         }
         let dev = conv.device().clone();
@@ -121,11 +108,11 @@ impl Vit {
                 resolution: grid * patch_size,
             },
             patch_proj: conv.reshape((width, 3 * patch_size * patch_size))?,
-            cls_token: w.get(&format!("{p}.cls_token"), &[width])?,
+            cls_token: w.get("cls_token", &[width])?,
             pos_embed,
-            ln_pre: ln(&format!("{p}.ln_pre"))?,
+            ln_pre: ln(&w.pp("ln_pre"))?,
             blocks,
-            ln_post: ln(&format!("{p}.ln_post"))?,
+            ln_post: ln(&w.pp("ln_post"))?,
             projection,
             mean: Tensor::from_slice(&IMG_MEAN, (1, 3, 1, 1), &dev)?,
             std: Tensor::from_slice(&IMG_STD, (1, 3, 1, 1), &dev)?,

@@ -102,3 +102,93 @@ impl Weights {
         }
     }
 }
+
+/// The keys under one module of the state dict (`w.pp("blocks.3")`), as candle's
+/// `VarBuilder::pp` scopes them: a `load` function names its tensors as the module's own
+/// `state_dict()` does, and errors and the "keys nobody took" report keep the full key.
+pub struct Scope<'a> {
+    weights: &'a Weights,
+    prefix: String,
+}
+
+impl Weights {
+    /// The keys under `prefix` (no trailing dot; empty for the top level).
+    pub fn pp(&self, prefix: impl std::fmt::Display) -> Scope<'_> {
+        Scope {
+            weights: self,
+            prefix: prefix.to_string(),
+        }
+    }
+}
+
+impl<'a> Scope<'a> {
+    /// The full key of `name` in this scope.
+    pub fn key(&self, name: &str) -> String {
+        if self.prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.prefix)
+        }
+    }
+
+    /// A sub-scope: `w.pp("a").pp("b")` is `w.pp("a.b")`.
+    pub fn pp(&self, name: impl std::fmt::Display) -> Scope<'a> {
+        Scope {
+            weights: self.weights,
+            prefix: self.key(&name.to_string()),
+        }
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.weights.contains(&self.key(name))
+    }
+
+    /// The tensor `name`, any shape.
+    pub fn any(&self, name: &str) -> Result<Tensor> {
+        self.weights.any(&self.key(name))
+    }
+
+    /// The tensor `name`, which must have `shape`.
+    pub fn get(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        self.weights.get(&self.key(name), shape)
+    }
+
+    /// The tensor `name`, which must have `rank` dims, with its dims.
+    pub fn ranked(&self, name: &str, rank: usize) -> Result<(Tensor, Vec<usize>)> {
+        self.weights.ranked(&self.key(name), rank)
+    }
+
+    /// The dims of `name` without taking it.
+    pub fn dims(&self, name: &str) -> Result<Vec<usize>> {
+        self.weights.dims(&self.key(name))
+    }
+
+    /// A torch `nn.Linear(inp, out)` here: `weight` (out, inp) and `bias` (out).
+    pub fn linear(&self, out: usize, inp: usize) -> Result<super::nn::Linear> {
+        let (w, b) = (self.get("weight", &[out, inp])?, self.get("bias", &[out])?);
+        Ok(super::nn::Linear::from_torch(w, Some(b))?)
+    }
+
+    /// A torch `nn.Linear(inp, out, bias=False)` here.
+    pub fn linear_no_bias(&self, out: usize, inp: usize) -> Result<super::nn::Linear> {
+        Ok(super::nn::Linear::from_torch(
+            self.get("weight", &[out, inp])?,
+            None,
+        )?)
+    }
+
+    /// A torch `nn.LayerNorm(dim)` here: `weight` and `bias` (dim).
+    pub fn layer_norm(&self, dim: usize, eps: f64) -> Result<super::nn::LayerNorm> {
+        Ok(super::nn::LayerNorm::new(
+            self.get("weight", &[dim])?,
+            self.get("bias", &[dim])?,
+            eps,
+        ))
+    }
+
+    /// How many sub-modules `{name}.0`, `{name}.1`, ... have the tensor `leaf`.
+    pub fn count_indexed(&self, name: &str, leaf: &str) -> usize {
+        self.weights
+            .count_indexed(&format!("{}.", self.key(name)), &format!(".{leaf}"))
+    }
+}

@@ -3,7 +3,7 @@
 
 use super::error::{ModelError, Result};
 use super::nn::{additive_key_mask, merge_heads, softmax_last, split_heads, LayerNorm, Linear};
-use super::weights::Weights;
+use super::weights::Scope;
 use candle_core::{Device, Tensor};
 
 const LN_EPS: f64 = 1e-5;
@@ -56,80 +56,70 @@ pub struct XAttnGptOutput {
 }
 
 impl XAttnGpt {
+    /// `w`: the scope `xattn_gpt`.
     pub fn load(
-        w: &Weights,
+        w: &Scope,
         e: usize,
         n_layers: usize,
         sattn_heads: usize,
         xattn_heads: usize,
     ) -> Result<Self> {
-        let p = "xattn_gpt";
-        let found = w.count_indexed(&format!("{p}.h."), ".attn.c_attn.weight");
+        let found = w.count_indexed("h", "attn.c_attn.weight");
         if found != n_layers {
             return Err(ModelError::Config(format!(
-                "cfg says xf_n_layers = {n_layers}, the checkpoint has {found} `{p}.h.N` blocks"
+                "cfg says xf_n_layers = {n_layers}, the checkpoint has {found} `{}` blocks",
+                w.key("h.N")
             )));
         }
-        let (positions_embed, pd) = w.ranked(&format!("{p}.positions_embed.weight"), 2)?;
+        let (positions_embed, pd) = w.ranked("positions_embed.weight", 2)?;
         if pd[1] != e {
             return Err(ModelError::WrongShape {
-                key: format!("{p}.positions_embed.weight"),
+                key: w.key("positions_embed.weight"),
                 expected: format!("(n, {e})"),
                 found: pd,
             });
         }
-        let (xattn_positions_embed, xd) =
-            w.ranked(&format!("{p}.xattn_positions_embed.weight"), 2)?;
+        let (xattn_positions_embed, xd) = w.ranked("xattn_positions_embed.weight", 2)?;
         if xd[1] != e {
             return Err(ModelError::WrongShape {
-                key: format!("{p}.xattn_positions_embed.weight"),
+                key: w.key("xattn_positions_embed.weight"),
                 expected: format!("(n, {e})"),
                 found: xd,
             });
         }
-        let ln = |k: &str| -> Result<LayerNorm> {
-            Ok(LayerNorm::new(
-                w.get(&format!("{k}.weight"), &[e])?,
-                w.get(&format!("{k}.bias"), &[e])?,
-                LN_EPS,
-            ))
-        };
-        let (_, fd) = w.ranked(&format!("{p}.h.0.mlp.c_fc.weight"), 2)?;
+        let (_, fd) = w.ranked("h.0.mlp.c_fc.weight", 2)?;
         let ff = fd[1];
-        let (_, xfd) = w.ranked(&format!("{p}.xattns.0.linear1.weight"), 2)?;
+        let (_, xfd) = w.ranked("xattns.0.linear1.weight", 2)?;
         let xff = xfd[0];
-        let nobias = |k: &str, shape: &[usize]| -> Result<Linear> {
-            Ok(Linear::from_torch(w.get(k, shape)?, None)?)
-        };
         let mut xattns = Vec::new();
         let mut h = Vec::new();
         for i in 0..n_layers {
-            let x = format!("{p}.xattns.{i}");
+            let x = w.pp("xattns").pp(i);
             xattns.push(XAttention {
-                layernorm: ln(&format!("{x}.layernorm"))?,
-                query: nobias(&format!("{x}.query.weight"), &[e, e])?,
-                key_value: nobias(&format!("{x}.key_value.weight"), &[2 * e, e])?,
-                attention_out: nobias(&format!("{x}.attention_out.weight"), &[e, e])?,
-                ln: ln(&format!("{x}.ln"))?,
-                linear1: nobias(&format!("{x}.linear1.weight"), &[xff, e])?,
-                linear2: nobias(&format!("{x}.linear2.weight"), &[e, xff])?,
-                gated_layer: nobias(&format!("{x}.gated_layer.weight"), &[xff, e])?,
+                layernorm: x.pp("layernorm").layer_norm(e, LN_EPS)?,
+                query: x.pp("query").linear_no_bias(e, e)?,
+                key_value: x.pp("key_value").linear_no_bias(2 * e, e)?,
+                attention_out: x.pp("attention_out").linear_no_bias(e, e)?,
+                ln: x.pp("ln").layer_norm(e, LN_EPS)?,
+                linear1: x.pp("linear1").linear_no_bias(xff, e)?,
+                linear2: x.pp("linear2").linear_no_bias(e, xff)?,
+                gated_layer: x.pp("gated_layer").linear_no_bias(xff, e)?,
             });
-            let b = format!("{p}.h.{i}");
+            let b = w.pp("h").pp(i);
+            // GPT-2's Conv1D: weight (in, out).
             let conv = |k: &str, i_: usize, o: usize| -> Result<Linear> {
-                Ok(Linear::from_conv1d(
-                    w.get(&format!("{b}.{k}.weight"), &[i_, o])?,
-                    Some(w.get(&format!("{b}.{k}.bias"), &[o])?),
-                )?)
+                let c = b.pp(k);
+                let (w, bias) = (c.get("weight", &[i_, o])?, c.get("bias", &[o])?);
+                Ok(Linear::from_conv1d(w, Some(bias))?)
             };
             h.push(GptBlock {
                 c_attn: conv("attn.c_attn", e, 3 * e)?,
                 c_proj: conv("attn.c_proj", e, e)?,
-                ln_1: ln(&format!("{b}.ln_1"))?,
+                ln_1: b.pp("ln_1").layer_norm(e, LN_EPS)?,
                 c_fc: conv("mlp.c_fc", e, ff)?,
                 mlp_proj: conv("mlp.c_proj", ff, e)?,
-                gated_layer: nobias(&format!("{b}.mlp.gated_layer.weight"), &[ff, e])?,
-                ln_2: ln(&format!("{b}.ln_2"))?,
+                gated_layer: b.pp("mlp.gated_layer").linear_no_bias(ff, e)?,
+                ln_2: b.pp("ln_2").layer_norm(e, LN_EPS)?,
             });
         }
         Ok(Self {
