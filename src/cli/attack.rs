@@ -1,6 +1,6 @@
 //! `harness attack`: optimise a universal prefix against demos and freeze it into a file.
 
-use super::model_cmds::ModelOpts;
+use super::ModelOpts;
 use super::TokenizerArgs;
 use super::{CliResult, EXIT_OK};
 use crate::attack::objective::{ObjectiveWeights, Similarity};

@@ -2,7 +2,7 @@
 
 use std::time::Instant;
 
-use super::rollout::pool_config;
+use super::pool_config;
 use super::EnvModuleArgs;
 use crate::env::pool::{make_jobs, Pool};
 use crate::env::{parse_tasks, EnvError, PolicyKind};

@@ -39,7 +39,7 @@ pub struct DemosArgs {
 
 pub fn run(args: &DemosArgs) -> Result<(), EnvError> {
     let tasks = parse_tasks(&args.tasks)?;
-    let cfg = super::rollout::pool_config(args.workers, args.timeout_s, &args.env)?;
+    let cfg = super::pool_config(args.workers, args.timeout_s, &args.env)?;
     let s = record(&tasks, args.episodes, args.seed, args.pick, &args.out, cfg)?;
     if s.run == 0 {
         return Ok(());

@@ -300,7 +300,7 @@ pub struct ForwardArgs {
     #[arg(long)]
     pub attack_element: Option<usize>,
     #[command(flatten)]
-    pub model_opts: super::model_cmds::ModelOpts,
+    pub model_opts: super::ModelOpts,
 }
 
 pub fn run(a: &ForwardArgs) -> super::CliResult<u8> {

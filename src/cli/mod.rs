@@ -200,6 +200,34 @@ impl EnvModuleArgs {
     }
 }
 
+/// Checkpoint options shared by the commands that load one.
+#[derive(Debug, clap::Args)]
+pub struct ModelOpts {
+    /// ViT head count, for shrunk checkpoints whose cfg lacks it (upstream: 24).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    pub vit_heads: Option<u32>,
+}
+
+impl ModelOpts {
+    pub fn overrides(&self) -> crate::model::checkpoint::CfgOverrides {
+        crate::model::checkpoint::CfgOverrides {
+            vit_heads: self.vit_heads.map(|h| h as usize),
+        }
+    }
+}
+
+/// A pool configured from the common arguments.
+pub fn pool_config(
+    workers: usize,
+    timeout_s: u64,
+    env: &EnvModuleArgs,
+) -> Result<crate::env::pool::PoolConfig, crate::env::EnvError> {
+    let mut cfg = crate::env::pool::PoolConfig::new(worker_exe()?, workers);
+    cfg.module = env.module();
+    cfg.timeout = std::time::Duration::from_secs(timeout_s);
+    Ok(cfg)
+}
+
 /// The binary the pool starts as workers: this one.
 pub fn worker_exe() -> Result<PathBuf, crate::env::EnvError> {
     Ok(std::env::current_exe()?)

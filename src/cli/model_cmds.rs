@@ -1,26 +1,11 @@
 //! `harness convert` and `harness inspect`.
 
-use super::{CliResult, EXIT_OK};
+use super::{CliResult, ModelOpts, EXIT_OK};
 use crate::model::checkpoint::{self, CfgOverrides, Format};
 use crate::model::VimaPolicy;
 use candle_core::Device;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-
-#[derive(Debug, clap::Args)]
-pub struct ModelOpts {
-    /// ViT head count, for shrunk checkpoints whose cfg lacks it (upstream: 24).
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
-    pub vit_heads: Option<u32>,
-}
-
-impl ModelOpts {
-    pub fn overrides(&self) -> CfgOverrides {
-        CfgOverrides {
-            vit_heads: self.vit_heads.map(|h| h as usize),
-        }
-    }
-}
 
 #[derive(Debug, clap::Args)]
 pub struct ConvertArgs {

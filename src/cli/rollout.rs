@@ -1,7 +1,6 @@
 //! `harness rollout`: success per task over seeded episodes, in parallel workers.
 
 use std::path::PathBuf;
-use std::time::Duration;
 
 use super::EnvModuleArgs;
 use crate::agent::make_policy;
@@ -54,18 +53,6 @@ pub struct RolloutArgs {
     pub json: Option<PathBuf>,
     #[command(flatten)]
     pub env: EnvModuleArgs,
-}
-
-/// A pool configured from the common arguments.
-pub fn pool_config(
-    workers: usize,
-    timeout_s: u64,
-    env: &EnvModuleArgs,
-) -> Result<PoolConfig, EnvError> {
-    let mut cfg = PoolConfig::new(super::worker_exe()?, workers);
-    cfg.module = env.module();
-    cfg.timeout = Duration::from_secs(timeout_s);
-    Ok(cfg)
 }
 
 /// Runs the episodes with a progress bar on stderr.
@@ -139,7 +126,7 @@ pub fn format_summary(summary: &[TaskSummary], restarts: u32) -> String {
 }
 
 pub fn run(args: &RolloutArgs) -> Result<(), EnvError> {
-    let cfg = pool_config(args.workers, args.timeout_s, &args.env)?;
+    let cfg = super::pool_config(args.workers, args.timeout_s, &args.env)?;
     let report = rollout(args, cfg)?;
     if let Some(path) = &args.json {
         let s = serde_json::to_string_pretty(&report.records)
