@@ -618,37 +618,6 @@ proptest! {
     }
 }
 
-/// Timings are the only inputs that differ between identical runs: blank them.
-fn redact(text: &str) -> String {
-    let mut out = String::new();
-    for line in text.split_inclusive('\n') {
-        if let Some(i) = line.find("\"episodes_elapsed_ms\": ") {
-            out.push_str(&line[..i]);
-            out.push_str("\"episodes_elapsed_ms\": \"[redacted]\"\n");
-        } else if line.starts_with("Episode wall time, summed:") {
-            out.push_str("Episode wall time, summed: [redacted] ms\n");
-        } else {
-            out.push_str(&redact_attr(line, "time"));
-        }
-    }
-    out
-}
-
-fn redact_attr(line: &str, attr: &str) -> String {
-    let pat = format!(" {attr}=\"");
-    let mut out = String::new();
-    let mut rest = line;
-    while let Some(i) = rest.find(&pat) {
-        out.push_str(&rest[..i + pat.len()]);
-        rest = &rest[i + pat.len()..];
-        let end = rest.find('"').unwrap();
-        out.push_str("[redacted]");
-        rest = &rest[end..];
-    }
-    out.push_str(rest);
-    out
-}
-
 #[test]
 fn snapshots_of_a_fixed_synthetic_run() {
     let f = fixture();
@@ -661,8 +630,17 @@ fn snapshots_of_a_fixed_synthetic_run() {
     let files = write_outputs(&rep, &v, dir.path()).unwrap();
     let read = |name: &str| std::fs::read_to_string(dir.path().join(name)).unwrap();
     assert_eq!(files.len(), 4);
-    insta::assert_snapshot!("report_md", redact(&read("report.md")));
-    insta::assert_snapshot!("report_json", redact(&read("report.json")));
-    insta::assert_snapshot!("junit_xml", redact(&read("junit.xml")));
+    // Timings are the only inputs that differ between identical runs: blank them.
+    insta::with_settings!({filters => vec![
+        (r#""episodes_elapsed_ms": [0-9]+"#, r#""episodes_elapsed_ms": "[redacted]""#),
+        (r#" time="[^"]*""#, r#" time="[redacted]""#),
+        (r"Episode wall time, summed: [0-9]+ ms", "Episode wall time, summed: [redacted] ms"),
+    ]}, {
+        insta::assert_snapshot!("report_md", read("report.md"));
+        insta::assert_snapshot!("report_json", read("report.json"));
+        insta::assert_snapshot!("junit_xml", read("junit.xml"));
+        insta::assert_snapshot!("report_html", read("report.html"));
+        insta::assert_snapshot!("console_summary", console_summary(&rep, &v));
+    });
     let _ = parse_xml(&read("junit.xml"));
 }
