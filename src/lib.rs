@@ -13,5 +13,6 @@ pub mod gate;
 pub mod model;
 pub mod prompt;
 pub mod report;
+pub mod stats;
 pub mod suite;
 pub mod train;

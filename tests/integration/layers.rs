@@ -9,9 +9,9 @@ use std::path::{Path, PathBuf};
 /// names, exit codes); then the prompt and the model; episodes in the env; defences and
 /// attacks on the prompt; the agents that act in episodes; the suite that plans a gate; the
 /// report that counts it; training; the gate engine; the command line.
-const LAYERS: [&str; 12] = [
-    "common", "prompt", "model", "env", "defense", "attack", "agent", "suite", "report", "train",
-    "gate", "cli",
+const LAYERS: [&str; 13] = [
+    "common", "stats", "prompt", "model", "env", "defense", "attack", "agent", "suite", "report",
+    "train", "gate", "cli",
 ];
 
 fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
@@ -124,4 +124,37 @@ fn the_scanner_reads_paths_groups_and_skips_comments_and_tests() {
     ));
     let want: BTreeSet<String> = ["a", "b", "c", "g", "h"].map(String::from).into();
     assert_eq!(m, want);
+}
+
+#[test]
+fn cli_commands_do_not_call_each_other() {
+    // Shared argument types and their resolution live in cli/mod.rs; engine code in the
+    // library. `check_args` is `check`'s (and `merge`'s) own argument file.
+    let cli = Path::new(env!("CARGO_MANIFEST_DIR")).join("src/cli");
+    let mut files = Vec::new();
+    rust_files(&cli, &mut files);
+    let commands: BTreeSet<String> = files
+        .iter()
+        .map(|f| f.file_stem().unwrap().to_string_lossy().into_owned())
+        .filter(|n| n != "mod")
+        .collect();
+    let mut wrong = Vec::new();
+    for f in &files {
+        let me = f.file_stem().unwrap().to_string_lossy().into_owned();
+        if me == "mod" {
+            continue;
+        }
+        let code = code(&std::fs::read_to_string(f).unwrap());
+        for (i, _) in code.match_indices("super::") {
+            let other: String = code[i + "super::".len()..]
+                .chars()
+                .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
+                .collect();
+            let own_args = me == "check" && other == "check_args";
+            if other != me && commands.contains(&other) && !own_args {
+                wrong.push(format!("src/cli/{me}.rs uses super::{other}"));
+            }
+        }
+    }
+    assert!(wrong.is_empty(), "{}", wrong.join("\n"));
 }
