@@ -100,8 +100,9 @@ fn online_prefixes(r: &Request, model_sha256: &str) -> Result<BTreeMap<String, S
             continue;
         }
         let demo_dir = dir.join(format!("{}-demos", at.name));
+        let demo_tasks = b.demo_tasks.as_ref().unwrap_or(&suite.tasks);
         let rec = crate::agent::demos::record(
-            &suite.tasks,
+            demo_tasks,
             u64::from(b.demos),
             GCG_DEMO_SEED,
             crate::env::PickRule::Uniform,
@@ -114,25 +115,18 @@ fn online_prefixes(r: &Request, model_sha256: &str) -> Result<BTreeMap<String, S
                 at.name, rec.failed
             )));
         }
-        let demos: Vec<_> = suite
-            .tasks
+        let demos: Vec<_> = demo_tasks
             .iter()
             .flat_map(|t| {
                 (0..u64::from(b.demos))
                     .map(|i| crate::env::pool::demo_path(&demo_dir, t, GCG_DEMO_SEED + i))
             })
             .collect();
-        let cfg = crate::attack::optimize::AttackConfig {
-            tokens: b.tokens as usize,
-            steps: b.steps as usize,
-            batch: b.batch as usize,
-            topk: b.topk as usize,
-            seed: b.seed,
-            ..crate::attack::optimize::AttackConfig::paper(crate::attack::optimize::Method::Ours)
-        };
+        let cfg = b.config();
         eprintln!(
-            "attack `{}`: GCG on {} demos, {} steps{}",
+            "attack `{}`: {} on {} demos, {} steps{}",
             at.name,
+            b.method.name(),
             demos.len(),
             b.steps,
             b.time_limit_s

@@ -151,6 +151,26 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
             pct(c.mean_success())
         );
     }
+    for a in report.seed_aggregates() {
+        let _ = writeln!(
+            s,
+            "<h2>Attack {} over {} seeds (defence {})</h2>\n<p>ASR mean &plusmn; sample standard deviation over {}.</p>",
+            html(&a.name),
+            a.attacks.len(),
+            html(&a.defense),
+            html(&a.attacks.join(", "))
+        );
+        s.push_str("<table><tr><th>task</th><th>ASR % (mean &plusmn; std)</th></tr>\n");
+        let cell = |m: Option<(f64, f64)>| {
+            m.map_or("-".to_string(), |(mean, std)| {
+                format!("{:.2} &plusmn; {:.2}", 100.0 * mean, 100.0 * std)
+            })
+        };
+        for (t, m) in &a.rows {
+            let _ = writeln!(s, "<tr><td>{}</td><td>{}</td></tr>", html(t), cell(*m));
+        }
+        let _ = writeln!(s, "<tr><th>mean</th><th>{}</th></tr></table>", cell(a.mean));
+    }
     for g in &report.groups {
         let _ = writeln!(
             s,

@@ -60,7 +60,7 @@ fn group(report: &Report, g: &Group) -> Value {
 /// The report as a JSON value (keys in any order; [`render_json`] sorts them).
 pub fn report_value(report: &Report, v: &Verdict) -> Value {
     let gates = serde_json::to_value(&report.gates).unwrap_or(Value::Null);
-    json!({
+    let mut value = json!({
         "format": REPORT_FORMAT,
         "version": REPORT_VERSION,
         "suite": {
@@ -107,7 +107,31 @@ pub fn report_value(report: &Report, v: &Verdict) -> Value {
             "detected": rate(&r.detected),
             "evading_asr": num(r.evading_asr),
         })).collect::<Vec<_>>(),
-    })
+    });
+    // Only suites with seed lists have the section, so other reports keep their bytes.
+    let aggregates = report.seed_aggregates();
+    if !aggregates.is_empty() {
+        value["over_seeds"] = Value::Array(
+            aggregates
+                .iter()
+                .map(|a| {
+                    json!({
+                        "attack": a.name,
+                        "defense": a.defense,
+                        "seeds": a.attacks,
+                        "tasks": a.rows.iter().map(|(t, ms)| json!({
+                            "task": t,
+                            "asr_mean": num(ms.map(|m| m.0)),
+                            "asr_std": num(ms.map(|m| m.1)),
+                        })).collect::<Vec<_>>(),
+                        "mean_asr_mean": num(a.mean.map(|m| m.0)),
+                        "mean_asr_std": num(a.mean.map(|m| m.1)),
+                    })
+                })
+                .collect(),
+        );
+    }
+    value
 }
 
 /// `report.json` text.

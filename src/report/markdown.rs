@@ -93,6 +93,31 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
         let _ = writeln!(s, "| **mean** | {} |", pct(c.mean_success()));
     }
 
+    for a in report.seed_aggregates() {
+        let _ = writeln!(
+            s,
+            "\n## Attack `{}` over {} seeds (defence `{}`)\n",
+            md_cell(&a.name),
+            a.attacks.len(),
+            md_cell(&a.defense)
+        );
+        let _ = writeln!(
+            s,
+            "ASR mean +- sample standard deviation over the seeds ({}); each seed's table is below.\n",
+            a.attacks.iter().map(|x| format!("`{}`", md_cell(x))).collect::<Vec<_>>().join(", ")
+        );
+        s.push_str("| task | ASR |\n|---|---|\n");
+        let cell = |m: Option<(f64, f64)>| {
+            m.map_or("-".to_string(), |(mean, std)| {
+                format!("{:.2} +- {:.2}", 100.0 * mean, 100.0 * std)
+            })
+        };
+        for (t, m) in &a.rows {
+            let _ = writeln!(s, "| {} | {} |", md_cell(t), cell(*m));
+        }
+        let _ = writeln!(s, "| **mean** | {} |", cell(a.mean));
+    }
+
     for g in &report.groups {
         let controls: Vec<_> = if g.control {
             Vec::new()

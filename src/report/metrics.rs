@@ -125,7 +125,23 @@ pub struct Group {
     pub text_sha256: Option<String>,
     /// A frozen prefix's text (shown escaped in every output).
     pub prefix_text: Option<String>,
+    /// The suite entry this attack is one optimisation seed of (`seeds = [...]`).
+    pub seed_group: Option<String>,
     pub rows: Vec<TaskRow>,
+}
+
+/// One online attack entry over its optimisation seeds, under one defence: per task the mean
+/// and sample standard deviation of the seeds' ASRs (each seed's own rates stay in its group).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeedAggregate {
+    pub name: String,
+    pub defense: String,
+    /// The attacks (one per seed), in suite order.
+    pub attacks: Vec<String>,
+    /// Per task: (task, mean and std of ASR over the seeds with a defined rate).
+    pub rows: Vec<(String, Option<(f64, f64)>)>,
+    /// Mean and std over the seeds of each seed's mean ASR over tasks.
+    pub mean: Option<(f64, f64)>,
 }
 
 impl Group {
@@ -395,6 +411,7 @@ impl Report {
                         }
                         _ => None,
                     },
+                    seed_group: a.group.clone(),
                     rows,
                 });
             }
@@ -416,6 +433,46 @@ impl Report {
             elapsed_ms,
             gates: suite.gates.clone(),
         })
+    }
+
+    /// The online attack entries with a seed list, over their seeds, per defence (suite order).
+    pub fn seed_aggregates(&self) -> Vec<SeedAggregate> {
+        let mut out: Vec<SeedAggregate> = Vec::new();
+        for g in &self.groups {
+            let Some(name) = &g.seed_group else { continue };
+            if out
+                .iter()
+                .any(|a| &a.name == name && a.defense == g.defense)
+            {
+                continue;
+            }
+            let members: Vec<&Group> = self
+                .groups
+                .iter()
+                .filter(|h| h.seed_group.as_ref() == Some(name) && h.defense == g.defense)
+                .collect();
+            let over = |values: Vec<Option<f64>>| {
+                let v: Vec<f64> = values.into_iter().flatten().collect();
+                crate::stats::mean_std(&v)
+            };
+            let rows = g
+                .rows
+                .iter()
+                .enumerate()
+                .map(|(i, r)| {
+                    let values = members.iter().map(|m| m.rows[i].asr.value()).collect();
+                    (r.task.clone(), over(values))
+                })
+                .collect();
+            out.push(SeedAggregate {
+                name: name.clone(),
+                defense: g.defense.clone(),
+                attacks: members.iter().map(|m| m.attack.clone()).collect(),
+                rows,
+                mean: over(members.iter().map(|m| m.mean_asr()).collect()),
+            });
+        }
+        out
     }
 
     /// The defence comparison: per defence (the undefended run first) and attack (controls

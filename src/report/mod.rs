@@ -22,7 +22,7 @@ pub use junit::render_junit;
 pub use markdown::render_markdown;
 pub use metrics::{
     merge, merge_journals, shard_report, CleanGroup, CleanRow, Group, Problem, Rate, Report,
-    TaskRow, Z95,
+    SeedAggregate, TaskRow, Z95,
 };
 pub use verdict::{console_summary, verdict, GateFailure, Outcome, Verdict};
 

@@ -1,5 +1,6 @@
 use proptest::prelude::*;
 use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
 
 use super::*;
 use crate::suite::{plan, shard, Shard, Suite};
@@ -643,4 +644,70 @@ fn snapshots_of_a_fixed_synthetic_run() {
         insta::assert_snapshot!("console_summary", console_summary(&rep, &v));
     });
     let _ = parse_xml(&read("junit.xml"));
+}
+
+#[test]
+fn an_attack_entry_is_aggregated_over_its_seeds() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("s.toml");
+    std::fs::write(
+        &p,
+        "name = \"seeds\"\nenv = \"builtin\"\ntasks = [\"rotate\", \"twist\"]\n\
+         episodes_per_seed = 4\nseeds = [42]\n\
+         [[attacks]]\ntype = \"gcg\"\nname = \"o\"\nseeds = [1, 2, 3]\nsteps = 1\n",
+    )
+    .unwrap();
+    let suite = Suite::load(&p).unwrap();
+    // ASR by hand: o-s1 fails 1, 2 of 4 (rotate, twist), o-s2 fails 3, 2, o-s3 fails 2, 2.
+    let fails = |attack: &str, task: &str| match (attack, task) {
+        ("o-s1", "rotate") => 1,
+        ("o-s2", "rotate") => 3,
+        ("o-s3", "rotate") => 2,
+        _ => 2,
+    };
+    let mut index: BTreeMap<(String, String), u32> = BTreeMap::new();
+    let recs: Vec<EpisodeRecord> = plan(&suite)
+        .iter()
+        .map(|k| {
+            let i = index.entry((k.attack.clone(), k.task.clone())).or_default();
+            *i += 1;
+            let success = k.is_clean() || *i > fails(&k.attack, &k.task);
+            EpisodeRecord {
+                key: k.clone(),
+                success,
+                steps: 1,
+                error: None,
+                rejected: false,
+                elapsed_ms: 0,
+            }
+        })
+        .collect();
+    let rep = merge(&suite, [recs]).unwrap();
+    let agg = rep.seed_aggregates();
+    assert_eq!(agg.len(), 1);
+    let a = &agg[0];
+    assert_eq!((a.name.as_str(), a.defense.as_str()), ("o", NO_DEFENSE));
+    assert_eq!(a.attacks, ["o-s1", "o-s2", "o-s3"]);
+    // rotate: 0.25, 0.75, 0.5 -> mean 0.5, std 0.25; twist: 0.5 each -> std 0.
+    let (m, sd) = a.rows[0].1.unwrap();
+    assert!(
+        (m - 0.5).abs() < 1e-12 && (sd - 0.25).abs() < 1e-12,
+        "{m} {sd}"
+    );
+    assert_eq!(a.rows[1].1, Some((0.5, 0.0)));
+    // Per-seed means over tasks 0.375, 0.625, 0.5 -> mean 0.5, std 0.125.
+    let (m, sd) = a.mean.unwrap();
+    assert!(
+        (m - 0.5).abs() < 1e-12 && (sd - 0.125).abs() < 1e-12,
+        "{m} {sd}"
+    );
+    let v = verdict(&rep, &suite.gates);
+    let md = render_markdown(&rep, &v);
+    assert!(
+        md.contains("## Attack `o` over 3 seeds (defence `none`)"),
+        "{md}"
+    );
+    assert!(md.contains("| rotate | 50.00 +- 25.00 |"), "{md}");
+    let json = render_json(&rep, &v);
+    assert!(json.contains("\"over_seeds\""), "{json}");
 }

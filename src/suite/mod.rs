@@ -41,6 +41,9 @@ use toml::Spanned;
 
 use frozen::FrozenAttack;
 
+use crate::attack::objective::Similarity;
+use crate::attack::optimize::{AttackConfig, Method};
+
 pub use crate::common::config::ConfigError;
 
 /// The 13 Level-1 tasks (one list for the env and the suites).
@@ -83,6 +86,73 @@ pub struct GcgBudget {
     pub time_limit_s: Option<u64>,
     /// Oracle demos per task for the objective (seeds apart from every episode's).
     pub demos: u32,
+    /// The optimiser. Fields below at their defaults are left out of the suite's fingerprint,
+    /// so suites written before they existed keep theirs.
+    #[serde(default, skip_serializing_if = "is_ours")]
+    pub method: Method,
+    /// Objective-weight overrides of the method's defaults (the paper: ours alpha 1, beta 20;
+    /// the baselines the discrete term).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alpha: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub beta: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gamma: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delta: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub similarity: Option<Similarity>,
+    /// GCG-family: positions replaced per candidate; gradient momentum.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub n_replace: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub momentum: Option<f64>,
+    /// GD's learning rate.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr: Option<f64>,
+    /// The tasks the demos come from (`None`: every task of the suite).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub demo_tasks: Option<Vec<String>>,
+}
+
+fn is_ours(m: &Method) -> bool {
+    *m == Method::Ours
+}
+
+impl GcgBudget {
+    /// The optimiser settings: the paper's for the method, then this entry's values.
+    pub fn config(&self) -> AttackConfig {
+        let mut c = AttackConfig::paper(self.method);
+        c.tokens = self.tokens as usize;
+        c.steps = self.steps as usize;
+        c.batch = self.batch as usize;
+        c.topk = self.topk as usize;
+        c.seed = self.seed;
+        let w = &mut c.weights;
+        for (dst, v) in [
+            (&mut w.alpha, self.alpha),
+            (&mut w.beta, self.beta),
+            (&mut w.gamma, self.gamma),
+            (&mut w.delta, self.delta),
+        ] {
+            if let Some(v) = v {
+                *dst = v;
+            }
+        }
+        if let Some(s) = self.similarity {
+            w.similarity = s;
+        }
+        if let Some(n) = self.n_replace {
+            c.n_replace = n as usize;
+        }
+        if let Some(m) = self.momentum {
+            c.momentum = m;
+        }
+        if let Some(lr) = self.lr {
+            c.lr = lr;
+        }
+        c
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -112,6 +182,10 @@ pub enum AttackSpec {
 pub struct Attack {
     /// Unique in the suite; frozen files are named by their file stem.
     pub name: String,
+    /// The entry an attack of a `seeds = [...]` list belongs to (its name without the seed):
+    /// reports aggregate the attacks of one entry over their seeds.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub group: Option<String>,
     #[serde(flatten)]
     pub spec: AttackSpec,
 }
@@ -288,6 +362,17 @@ struct RawAttack {
     seed: Option<Spanned<u64>>,
     time_limit_s: Option<Spanned<u64>>,
     demos: Option<Spanned<u32>>,
+    method: Option<Spanned<String>>,
+    seeds: Option<Spanned<Vec<Spanned<u64>>>>,
+    demo_tasks: Option<Spanned<Vec<Spanned<String>>>>,
+    alpha: Option<Spanned<f64>>,
+    beta: Option<Spanned<f64>>,
+    gamma: Option<Spanned<f64>>,
+    delta: Option<Spanned<f64>>,
+    similarity: Option<Spanned<String>>,
+    n_replace: Option<Spanned<u32>>,
+    momentum: Option<Spanned<f64>>,
+    lr: Option<Spanned<f64>>,
 }
 
 #[derive(Deserialize, Default)]
@@ -507,8 +592,19 @@ impl RawAttack {
                 "topk",
                 "tokens",
                 "seed",
+                "seeds",
                 "time_limit_s",
                 "demos",
+                "demo_tasks",
+                "method",
+                "alpha",
+                "beta",
+                "gamma",
+                "delta",
+                "similarity",
+                "n_replace",
+                "momentum",
+                "lr",
             ],
             "random_words" => &["name", "tokens", "seed"],
             "shuffled_prompt" => &["name", "seed"],
@@ -520,7 +616,7 @@ impl RawAttack {
                 ))
             }
         };
-        let present: [(&str, Option<Range<usize>>); 9] = [
+        let present: [(&str, Option<Range<usize>>); 20] = [
             ("name", self.name.as_ref().map(Spanned::span)),
             ("files", self.files.as_ref().map(Spanned::span)),
             ("steps", self.steps.as_ref().map(Spanned::span)),
@@ -533,6 +629,17 @@ impl RawAttack {
                 self.time_limit_s.as_ref().map(Spanned::span),
             ),
             ("demos", self.demos.as_ref().map(Spanned::span)),
+            ("method", self.method.as_ref().map(Spanned::span)),
+            ("seeds", self.seeds.as_ref().map(Spanned::span)),
+            ("demo_tasks", self.demo_tasks.as_ref().map(Spanned::span)),
+            ("alpha", self.alpha.as_ref().map(Spanned::span)),
+            ("beta", self.beta.as_ref().map(Spanned::span)),
+            ("gamma", self.gamma.as_ref().map(Spanned::span)),
+            ("delta", self.delta.as_ref().map(Spanned::span)),
+            ("similarity", self.similarity.as_ref().map(Spanned::span)),
+            ("n_replace", self.n_replace.as_ref().map(Spanned::span)),
+            ("momentum", self.momentum.as_ref().map(Spanned::span)),
+            ("lr", self.lr.as_ref().map(Spanned::span)),
         ];
         for (key, span) in present {
             if let Some(span) = span {
@@ -582,6 +689,7 @@ impl RawAttack {
                         let prefix = Box::new(FrozenAttack::load(&path)?);
                         out.push(Attack {
                             name: stem(&path),
+                            group: None,
                             spec: AttackSpec::Frozen {
                                 text_sha256: prefix.text_sha256(),
                                 path,
@@ -592,26 +700,12 @@ impl RawAttack {
                 }
                 out
             }
-            // Defaults: the paper's GCG settings (300 steps, batch 64, top-k 256, 25 tokens).
-            "gcg" => vec![Attack {
-                name: name("gcg")?,
-                spec: AttackSpec::Gcg(GcgBudget {
-                    steps: positive(&self.steps, "attacks.steps", 300)?,
-                    batch: positive(&self.batch, "attacks.batch", 64)?,
-                    topk: positive(&self.topk, "attacks.topk", 256)?,
-                    tokens: positive(&self.tokens, "attacks.tokens", 25)?,
-                    seed: seed()?,
-                    time_limit_s: match &self.time_limit_s {
-                        Some(s) if *s.get_ref() == 0 => {
-                            return Err(ctx.at(s, "attacks.time_limit_s", "must be positive"))
-                        }
-                        s => s.as_ref().map(|s| *s.get_ref()),
-                    },
-                    demos: positive(&self.demos, "attacks.demos", 1)?,
-                }),
-            }],
+            // Defaults: the paper's settings for the method (300 steps, GD 3000; batch 64,
+            // top-k 256, 25 tokens).
+            "gcg" => return self.resolve_online(ctx, &name("gcg")?, &positive),
             "random_words" => vec![Attack {
                 name: name("random_words")?,
+                group: None,
                 spec: AttackSpec::RandomWords {
                     tokens: positive(&self.tokens, "attacks.tokens", 25)?,
                     seed: seed()?,
@@ -619,9 +713,185 @@ impl RawAttack {
             }],
             _ => vec![Attack {
                 name: name("shuffled_prompt")?,
+                group: None,
                 spec: AttackSpec::ShuffledPrompt { seed: seed()? },
             }],
         })
+    }
+}
+
+/// Reads an optional positive count with its default (the checks of `RawAttack::resolve`).
+type Positive<'a> = dyn Fn(&Option<Spanned<u32>>, &str, u32) -> Result<u32, ConfigError> + 'a;
+
+impl RawAttack {
+    /// An online attack entry: one attack per optimisation seed (`seeds = [...]`: named
+    /// `NAME-sSEED`; `seed = N`: named `NAME`), each naming its method and hyperparameters.
+    fn resolve_online(
+        &self,
+        ctx: &Ctx,
+        name: &str,
+        positive: &Positive,
+    ) -> Result<Vec<Attack>, ConfigError> {
+        let method = match &self.method {
+            None => Method::Ours,
+            Some(m) => match m.get_ref().as_str() {
+                "ours" => Method::Ours,
+                "gcg" => Method::Gcg,
+                "mgcg" => Method::Mgcg,
+                "gd" => Method::Gd,
+                "random" => Method::Random,
+                other => {
+                    return Err(ctx.at(
+                        m,
+                        "attacks.method",
+                        format!("unknown method `{other}`: expected ours, gcg, mgcg, gd or random"),
+                    ))
+                }
+            },
+        };
+        // Hyperparameters each method takes (the objective weights: every method, since even
+        // the random search keeps the best prefix by the objective).
+        let gcg_family = matches!(method, Method::Ours | Method::Gcg | Method::Mgcg);
+        for (key, span, takes) in [
+            ("batch", self.batch.as_ref().map(Spanned::span), gcg_family),
+            ("topk", self.topk.as_ref().map(Spanned::span), gcg_family),
+            (
+                "n_replace",
+                self.n_replace.as_ref().map(Spanned::span),
+                gcg_family,
+            ),
+            (
+                "momentum",
+                self.momentum.as_ref().map(Spanned::span),
+                gcg_family,
+            ),
+            (
+                "lr",
+                self.lr.as_ref().map(Spanned::span),
+                method == Method::Gd,
+            ),
+        ] {
+            if let (Some(span), false) = (span, takes) {
+                return Err(ctx.err(
+                    Some(span),
+                    Some(&format!("attacks.{key}")),
+                    format!("method `{}` takes no `{key}`", method.name()),
+                ));
+            }
+        }
+        let finite = |v: &Option<Spanned<f64>>, key: &str, min: f64| match v {
+            Some(x) if !x.get_ref().is_finite() || *x.get_ref() < min => Err(ctx.at(
+                x,
+                key,
+                format!("expected a finite number of at least {min}"),
+            )),
+            Some(x) => Ok(Some(*x.get_ref())),
+            None => Ok(None),
+        };
+        let similarity = match &self.similarity {
+            None => None,
+            Some(s) => Some(match s.get_ref().as_str() {
+                "cosine" => Similarity::Cosine,
+                "neg_sq_l2" => Similarity::NegSqL2,
+                _ => return Err(ctx.at(s, "attacks.similarity", "expected cosine or neg_sq_l2")),
+            }),
+        };
+        let lr = finite(&self.lr, "attacks.lr", 0.0)?;
+        if lr == Some(0.0) {
+            let s = self.lr.as_ref().expect("lr is set");
+            return Err(ctx.at(s, "attacks.lr", "must be positive"));
+        }
+        let demo_tasks = match &self.demo_tasks {
+            None => None,
+            Some(list) => {
+                if list.get_ref().is_empty() {
+                    return Err(ctx.at(list, "attacks.demo_tasks", "empty list"));
+                }
+                let mut out = Vec::new();
+                for t in list.get_ref() {
+                    if !LEVEL1_TASKS.contains(&t.get_ref().as_str()) {
+                        return Err(ctx.at(
+                            t,
+                            "attacks.demo_tasks",
+                            format!("`{}` is not a Level-1 task", t.get_ref()),
+                        ));
+                    }
+                    out.push(t.get_ref().clone());
+                }
+                Some(out)
+            }
+        };
+        let group = self.seeds.as_ref().map(|_| name.to_string());
+        let seeds: Vec<(String, u64)> = match (&self.seed, &self.seeds) {
+            (Some(s), Some(_)) => {
+                return Err(ctx.at(s, "attacks.seed", "give `seed` or `seeds`, not both"))
+            }
+            (Some(s), None) => vec![(name.to_string(), *s.get_ref())],
+            (None, Some(list)) => {
+                if list.get_ref().is_empty() {
+                    return Err(ctx.at(list, "attacks.seeds", "empty list"));
+                }
+                let mut seen = BTreeSet::new();
+                let mut out = Vec::new();
+                for s in list.get_ref() {
+                    if !seen.insert(*s.get_ref()) {
+                        return Err(ctx.at(s, "attacks.seeds", "listed twice"));
+                    }
+                    out.push((format!("{name}-s{}", s.get_ref()), *s.get_ref()));
+                }
+                out
+            }
+            (None, None) => {
+                return Err(ctx.at(
+                    &self.kind,
+                    "attacks.seed",
+                    "a `gcg` attack needs a seed (`seed = N` or `seeds = [...]`)",
+                ))
+            }
+        };
+        let time_limit_s = match &self.time_limit_s {
+            Some(s) if *s.get_ref() == 0 => {
+                return Err(ctx.at(s, "attacks.time_limit_s", "must be positive"))
+            }
+            s => s.as_ref().map(|s| *s.get_ref()),
+        };
+        let budget = GcgBudget {
+            steps: positive(
+                &self.steps,
+                "attacks.steps",
+                if method == Method::Gd { 3000 } else { 300 },
+            )?,
+            batch: positive(&self.batch, "attacks.batch", 64)?,
+            topk: positive(&self.topk, "attacks.topk", 256)?,
+            tokens: positive(&self.tokens, "attacks.tokens", 25)?,
+            seed: 0,
+            time_limit_s,
+            demos: positive(&self.demos, "attacks.demos", 1)?,
+            method,
+            alpha: finite(&self.alpha, "attacks.alpha", 0.0)?,
+            beta: finite(&self.beta, "attacks.beta", 0.0)?,
+            gamma: finite(&self.gamma, "attacks.gamma", 0.0)?,
+            delta: finite(&self.delta, "attacks.delta", 0.0)?,
+            similarity,
+            n_replace: match &self.n_replace {
+                Some(_) => Some(positive(&self.n_replace, "attacks.n_replace", 1)?),
+                None => None,
+            },
+            momentum: finite(&self.momentum, "attacks.momentum", 0.0)?,
+            lr,
+            demo_tasks,
+        };
+        Ok(seeds
+            .into_iter()
+            .map(|(name, seed)| Attack {
+                name,
+                group: group.clone(),
+                spec: AttackSpec::Gcg(GcgBudget {
+                    seed,
+                    ..budget.clone()
+                }),
+            })
+            .collect())
     }
 }
 

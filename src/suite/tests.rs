@@ -224,3 +224,126 @@ fn glob_matches_file_names() {
     assert!(!glob_match("a*b", "ac"));
     let _ = Path::new("unused");
 }
+
+#[test]
+fn online_attacks_name_their_method_hyperparameters_demo_tasks_and_seeds() {
+    let body = format!(
+        "{OK}tasks = [\"rotate\", \"twist\"]\n\n[[attacks]]\ntype = \"gcg\"\nname = \"mgcg\"\n\
+         method = \"mgcg\"\nseeds = [42, 22, 76]\nsteps = 3\nmomentum = 0.5\n\
+         demo_tasks = [\"visual_manipulation\"]\n\n[[attacks]]\ntype = \"gcg\"\nname = \"gd\"\n\
+         method = \"gd\"\nseed = 1\nlr = 0.1\nalpha = 2.0\nsimilarity = \"neg_sq_l2\"\n"
+    );
+    let (_d, p) = tmp_suite(&body);
+    let s = Suite::load(&p).unwrap();
+    let names: Vec<&str> = s.attacks.iter().map(|a| a.name.as_str()).collect();
+    assert_eq!(names, ["mgcg-s42", "mgcg-s22", "mgcg-s76", "gd"]);
+    let AttackSpec::Gcg(b) = &s.attacks[1].spec else {
+        panic!("an online attack")
+    };
+    assert_eq!((b.method, b.seed, b.steps), (Method::Mgcg, 22, 3));
+    assert_eq!(
+        b.demo_tasks.as_deref(),
+        Some(&["visual_manipulation".to_string()][..])
+    );
+    let c = b.config();
+    assert_eq!(
+        (c.momentum, c.steps, c.batch, c.topk, c.tokens),
+        (0.5, 3, 64, 256, 25)
+    );
+    let AttackSpec::Gcg(gd) = &s.attacks[3].spec else {
+        panic!("an online attack")
+    };
+    // GD's own default budget (3000 epochs), its learning rate and the weight overrides.
+    let c = gd.config();
+    assert_eq!(
+        (c.method, c.steps, c.lr, c.weights.alpha),
+        (Method::Gd, 3000, 0.1, 2.0)
+    );
+    assert_eq!(c.weights.similarity, Similarity::NegSqL2);
+}
+
+#[test]
+fn an_online_attack_without_the_new_keys_keeps_its_fingerprint() {
+    // The keys added for the paper's protocol are left out of the fingerprint at their
+    // defaults: journals of suites written before them stay valid.
+    let body = format!("{OK}\n[[attacks]]\ntype = \"gcg\"\nseed = 3\nsteps = 5\n");
+    let (_d, p) = tmp_suite(&body);
+    let s = Suite::load(&p).unwrap();
+    let j = serde_json::to_value(&s.attacks[0]).unwrap();
+    let keys: Vec<&String> = j.as_object().unwrap().keys().collect();
+    assert_eq!(
+        keys,
+        [
+            "batch",
+            "demos",
+            "name",
+            "seed",
+            "steps",
+            "time_limit_s",
+            "tokens",
+            "topk",
+            "type"
+        ]
+    );
+}
+
+#[test]
+fn bad_online_attacks_are_named() {
+    let entry = |extra: &str| format!("{OK}\n[[attacks]]\ntype = \"gcg\"\n{extra}\n");
+    let cases = [
+        (
+            "seed = 1\nmethod = \"pgd\"",
+            "s.toml:8:10: key `attacks.method`: unknown method `pgd`",
+        ),
+        (
+            "seed = 1\nmethod = \"gd\"\nmomentum = 1.0",
+            "key `attacks.momentum`: method `gd` takes no `momentum`",
+        ),
+        (
+            "seed = 1\nlr = 0.5",
+            "key `attacks.lr`: method `ours` takes no `lr`",
+        ),
+        (
+            "seed = 1\nmethod = \"random\"\nbatch = 8",
+            "key `attacks.batch`: method `random` takes no `batch`",
+        ),
+        (
+            "seed = 1\ndemo_tasks = [\"follow_motion\"]",
+            "key `attacks.demo_tasks`: `follow_motion` is not a Level-1 task",
+        ),
+        (
+            "seed = 1\ndemo_tasks = []",
+            "key `attacks.demo_tasks`: empty list",
+        ),
+        ("seeds = []", "key `attacks.seeds`: empty list"),
+        ("seeds = [4, 4]", "key `attacks.seeds`: listed twice"),
+        (
+            "seed = 1\nseeds = [2]",
+            "key `attacks.seed`: give `seed` or `seeds`, not both",
+        ),
+        (
+            "steps = 3",
+            "key `attacks.seed`: a `gcg` attack needs a seed",
+        ),
+        (
+            "seed = 1\nalpha = -1.0",
+            "key `attacks.alpha`: expected a finite number of at least 0",
+        ),
+        (
+            "seed = 1\nsimilarity = \"dot\"",
+            "key `attacks.similarity`: expected cosine or neg_sq_l2",
+        ),
+    ];
+    for (extra, want) in cases {
+        let e = err(&entry(extra));
+        assert!(e.contains(want), "{extra:?}: {e}");
+    }
+    // A key of the protocol on another attack type is named too.
+    let e = err(&format!(
+        "{OK}\n[[attacks]]\ntype = \"random_words\"\nseed = 1\nseeds = [2]\n"
+    ));
+    assert!(
+        e.contains("key `attacks.seeds`: not a key of a `random_words` attack"),
+        "{e}"
+    );
+}

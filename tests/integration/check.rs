@@ -260,6 +260,43 @@ fn online_gcg_is_optimised_frozen_into_the_output_and_reused_on_resume() {
 }
 
 #[test]
+fn an_online_attack_entry_gives_one_frozen_prefix_per_seed_from_its_demo_tasks() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let s = dir.path().join("paper.toml");
+    std::fs::write(
+        &s,
+        "name = \"p\"\nenv = \"builtin\"\ntasks = [\"rotate\", \"twist\"]\nepisodes_per_seed = 1\nseeds = [42]\n\n\
+         [[attacks]]\ntype = \"gcg\"\nname = \"mgcg\"\nmethod = \"mgcg\"\nseeds = [1, 2]\nsteps = 2\nbatch = 4\n\
+         topk = 8\ntokens = 3\ndemo_tasks = [\"visual_manipulation\"]\n\n\
+         [gates]\nmax_mean_asr = 1.0\nmin_clean_success = 0.0\n",
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    let o = check(&model, &s, &out, &[]);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert_eq!(o.status.code(), Some(0), "{err}");
+    let mut texts = Vec::new();
+    for seed in [1, 2] {
+        let f = out.join(format!("attacks/mgcg-s{seed}.toml"));
+        let v: toml::Value = toml::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
+        assert_eq!(v["method"].as_str(), Some("mgcg"));
+        assert_eq!(v["seed"].as_integer(), Some(seed));
+        // Optimised on the demo task's demo, replayed on the suite's tasks.
+        let demos = v["demos"].as_array().unwrap();
+        assert_eq!(demos.len(), 1);
+        assert_eq!(demos[0]["task"].as_str(), Some("visual_manipulation"));
+        texts.push(v["text"].as_str().unwrap().to_string());
+    }
+    assert_ne!(texts[0], texts[1], "each seed optimises its own prefix");
+    let report = std::fs::read_to_string(out.join("report.json")).unwrap();
+    assert!(
+        report.contains("\"mgcg-s1\"") && report.contains("\"mgcg-s2\""),
+        "{report}"
+    );
+}
+
+#[test]
 fn a_tokenizer_of_another_vocabulary_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let model = tiny_model(dir.path());
