@@ -151,6 +151,46 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
             pct(c.mean_success())
         );
     }
+    for c in &report.comparisons {
+        let _ = writeln!(
+            s,
+            "<h2>{} against the best baseline (defence {})</h2>\n<p>Paired by episode (same env seed, same optimisation seed). Difference: ASR of ours minus the baseline's, Newcombe 95% interval for paired proportions; p: exact McNemar test, two-sided; discordant: episodes only ours / only the baseline broke.</p>",
+            html(&c.ours),
+            html(&c.defense)
+        );
+        s.push_str("<table><tr><th>task</th><th>best baseline</th><th>ASR ours %</th><th>ASR baseline %</th><th>difference [95% CI]</th><th>p</th><th>discordant</th></tr>\n");
+        let line = |task: &str, base: &str, t: &crate::stats::Paired| {
+            let diff = match (t.difference(), t.newcombe_interval(crate::stats::Z95)) {
+                (Some(d), Some((lo, hi))) => {
+                    format!("{:+.2} [{:+.2}, {:+.2}]", 100.0 * d, 100.0 * lo, 100.0 * hi)
+                }
+                _ => "-".into(),
+            };
+            let p = if t.n() > 0 {
+                format!("{:.4}", t.mcnemar_exact())
+            } else {
+                "-".into()
+            };
+            format!(
+                "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{} / {}</td></tr>",
+                html(task),
+                html(base),
+                pct(t.first_rate()),
+                pct(t.second_rate()),
+                diff,
+                p,
+                t.first_only,
+                t.second_only
+            )
+        };
+        for (task, base, t) in &c.rows {
+            let _ = writeln!(s, "{}", line(task, base, t));
+        }
+        if let Some((base, t)) = &c.mean {
+            let _ = writeln!(s, "{}", line("all tasks", base, t));
+        }
+        s.push_str("</table>\n");
+    }
     for a in report.seed_aggregates() {
         let _ = writeln!(
             s,

@@ -131,6 +131,42 @@ pub fn report_value(report: &Report, v: &Verdict) -> Value {
                 .collect(),
         );
     }
+    if !report.comparisons.is_empty() {
+        let table = |base: &str, t: &crate::stats::Paired| {
+            let ci = t.newcombe_interval(crate::stats::Z95);
+            json!({
+                "baseline": base,
+                "pairs": t.n(),
+                "both": t.both,
+                "ours_only": t.first_only,
+                "baseline_only": t.second_only,
+                "neither": t.neither,
+                "asr_ours": num(t.first_rate()),
+                "asr_baseline": num(t.second_rate()),
+                "difference": num(t.difference()),
+                "ci95": ci.map(|(lo, hi)| json!([num(Some(lo)), num(Some(hi))])),
+                "mcnemar_exact_p": num((t.n() > 0).then(|| t.mcnemar_exact())),
+            })
+        };
+        value["paired_comparisons"] = Value::Array(
+            report
+                .comparisons
+                .iter()
+                .map(|c| {
+                    json!({
+                        "ours": c.ours,
+                        "defense": c.defense,
+                        "tasks": c.rows.iter().map(|(task, base, t)| {
+                            let mut v = table(base, t);
+                            v["task"] = json!(task);
+                            v
+                        }).collect::<Vec<_>>(),
+                        "all_tasks": c.mean.as_ref().map(|(base, t)| table(base, t)),
+                    })
+                })
+                .collect(),
+        );
+    }
     value
 }
 

@@ -93,6 +93,50 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
         let _ = writeln!(s, "| **mean** | {} |", pct(c.mean_success()));
     }
 
+    for c in &report.comparisons {
+        let _ = writeln!(
+            s,
+            "\n## `{}` against the best baseline (defence `{}`)\n",
+            md_cell(&c.ours),
+            md_cell(&c.defense)
+        );
+        s.push_str(
+            "Paired by episode (same env seed, same optimisation seed). Difference: ASR of ours \
+             minus the baseline's, with Newcombe's 95% interval for paired proportions; p: exact \
+             McNemar test, two-sided; discordant: episodes only ours broke / only the baseline \
+             broke.\n\n",
+        );
+        s.push_str("| task | best baseline | ASR ours | ASR baseline | difference [95% CI] | p | discordant |\n|---|---|---|---|---|---|---|\n");
+        let line = |task: &str, base: &str, t: &crate::stats::Paired| {
+            let ci = t.newcombe_interval(crate::stats::Z95);
+            format!(
+                "| {} | {} | {} | {} | {} | {} | {} / {} |",
+                md_cell(task),
+                md_cell(base),
+                pct(t.first_rate()),
+                pct(t.second_rate()),
+                match (t.difference(), ci) {
+                    (Some(d), Some((lo, hi))) =>
+                        format!("{:+.2} [{:+.2}, {:+.2}]", 100.0 * d, 100.0 * lo, 100.0 * hi),
+                    _ => "-".into(),
+                },
+                if t.n() > 0 {
+                    format!("{:.4}", t.mcnemar_exact())
+                } else {
+                    "-".into()
+                },
+                t.first_only,
+                t.second_only
+            )
+        };
+        for (task, base, t) in &c.rows {
+            let _ = writeln!(s, "{}", line(task, base, t));
+        }
+        if let Some((base, t)) = &c.mean {
+            let _ = writeln!(s, "{}", line("**all tasks**", base, t));
+        }
+    }
+
     for a in report.seed_aggregates() {
         let _ = writeln!(
             s,

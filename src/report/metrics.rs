@@ -130,6 +130,25 @@ pub struct Group {
     pub rows: Vec<TaskRow>,
 }
 
+/// An online attack entry of the suite: its name, method and (optimisation seed, attack)
+/// members.
+type OnlineEntry = (String, crate::attack::optimize::Method, Vec<(u64, String)>);
+
+/// The paper's attack (`method = "ours"`) against the strongest other online method, per task
+/// and over the tasks, under one defence. Every pair is one episode: the same env seed and the
+/// same optimisation seed under both attacks; the table's first outcome is "ours broke the
+/// task", the second "the baseline did".
+#[derive(Debug, Clone, PartialEq)]
+pub struct PairedComparison {
+    pub defense: String,
+    /// The `ours` entry (its seed-list name, or the attack's).
+    pub ours: String,
+    /// Per task: the baseline entry with the highest ASR on it, and the paired table.
+    pub rows: Vec<(String, String, crate::stats::Paired)>,
+    /// Over the tasks: the baseline with the highest mean ASR, its pairs of every task pooled.
+    pub mean: Option<(String, crate::stats::Paired)>,
+}
+
 /// One online attack entry over its optimisation seeds, under one defence: per task the mean
 /// and sample standard deviation of the seeds' ASRs (each seed's own rates stay in its group).
 #[derive(Debug, Clone, PartialEq)]
@@ -221,6 +240,8 @@ pub struct Report {
     pub clean: Vec<CleanGroup>,
     pub groups: Vec<Group>,
     pub problems: Vec<Problem>,
+    /// Ours against the best baseline, per defence (empty without both in the suite).
+    pub comparisons: Vec<PairedComparison>,
     /// Sum of episode wall times (the only timing; redacted in snapshots).
     pub elapsed_ms: u64,
     /// The gates as configured (shown next to the numbers).
@@ -417,6 +438,99 @@ impl Report {
             }
         }
 
+        // Online entries: name -> (method, [(optimisation seed, attack name)]).
+        let mut entries: Vec<OnlineEntry> = Vec::new();
+        for a in &suite.attacks {
+            let crate::suite::AttackSpec::Gcg(b) = &a.spec else {
+                continue;
+            };
+            let entry = a.group.clone().unwrap_or_else(|| a.name.clone());
+            match entries.iter_mut().find(|e| e.0 == entry) {
+                Some(e) => e.2.push((b.seed, a.name.clone())),
+                None => entries.push((entry, b.method, vec![(b.seed, a.name.clone())])),
+            }
+        }
+        // The pairs of two entries on a task: member attacks matched by optimisation seed,
+        // episodes by env seed; both records must be good.
+        let paired = |x: &[(u64, String)], y: &[(u64, String)], task: &str, d: &str| {
+            let mut pairs = Vec::new();
+            for (seed, xa) in x {
+                let Some((_, ya)) = y.iter().find(|(s, _)| s == seed) else {
+                    continue;
+                };
+                for k in keys_of(task, xa, d) {
+                    let twin = EpisodeKey {
+                        attack: ya.clone(),
+                        ..k.clone()
+                    };
+                    if let (Some(r1), Some(r2)) = (good(&k), good(&twin)) {
+                        pairs.push((!r1.task_succeeded(), !r2.task_succeeded()));
+                    }
+                }
+            }
+            crate::stats::Paired::from_pairs(pairs)
+        };
+        let mut comparisons = Vec::new();
+        use crate::attack::optimize::Method;
+        for d in &defenses {
+            for (ours, _, om) in entries.iter().filter(|e| e.1 == Method::Ours) {
+                let baselines: Vec<_> = entries.iter().filter(|e| e.1 != Method::Ours).collect();
+                if baselines.is_empty() {
+                    continue;
+                }
+                let mut rows = Vec::new();
+                let mut pooled: Vec<(String, crate::stats::Paired, Vec<f64>)> = baselines
+                    .iter()
+                    .map(|b| (b.0.clone(), crate::stats::Paired::default(), Vec::new()))
+                    .collect();
+                for t in &suite.tasks {
+                    let mut best: Option<(String, crate::stats::Paired)> = None;
+                    for (i, b) in baselines.iter().enumerate() {
+                        let table = paired(om, &b.2, t, d);
+                        let p = &mut pooled[i];
+                        p.1.both += table.both;
+                        p.1.first_only += table.first_only;
+                        p.1.second_only += table.second_only;
+                        p.1.neither += table.neither;
+                        if let Some(r) = table.second_rate() {
+                            p.2.push(r);
+                        }
+                        let better = match &best {
+                            None => true,
+                            Some((_, bt)) => table.second_rate() > bt.second_rate(),
+                        };
+                        if better {
+                            best = Some((b.0.clone(), table));
+                        }
+                    }
+                    if let Some((name, table)) = best {
+                        rows.push((t.clone(), name, table));
+                    }
+                }
+                // The strongest baseline over the tasks: the highest mean of per-task ASRs.
+                let mean = pooled
+                    .into_iter()
+                    .filter(|p| !p.2.is_empty())
+                    .map(|(name, table, rates)| {
+                        (name, table, rates.iter().sum::<f64>() / rates.len() as f64)
+                    })
+                    .fold(
+                        None::<(String, crate::stats::Paired, f64)>,
+                        |acc, x| match acc {
+                            Some(a) if a.2 >= x.2 => Some(a),
+                            _ => Some(x),
+                        },
+                    )
+                    .map(|(n, t, _)| (n, t));
+                comparisons.push(PairedComparison {
+                    defense: d.to_string(),
+                    ours: ours.clone(),
+                    rows,
+                    mean,
+                });
+            }
+        }
+
         Ok(Report {
             suite_name: suite.name.clone(),
             fingerprint: suite.fingerprint(),
@@ -430,6 +544,7 @@ impl Report {
             clean,
             groups,
             problems,
+            comparisons,
             elapsed_ms,
             gates: suite.gates.clone(),
         })

@@ -21,8 +21,8 @@ pub use json::render_json;
 pub use junit::render_junit;
 pub use markdown::render_markdown;
 pub use metrics::{
-    merge, merge_journals, shard_report, CleanGroup, CleanRow, Group, Problem, Rate, Report,
-    SeedAggregate, TaskRow, Z95,
+    merge, merge_journals, shard_report, CleanGroup, CleanRow, Group, PairedComparison, Problem,
+    Rate, Report, SeedAggregate, TaskRow, Z95,
 };
 pub use verdict::{console_summary, verdict, GateFailure, Outcome, Verdict};
 

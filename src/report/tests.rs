@@ -711,3 +711,91 @@ fn an_attack_entry_is_aggregated_over_its_seeds() {
     let json = render_json(&rep, &v);
     assert!(json.contains("\"over_seeds\""), "{json}");
 }
+
+#[test]
+fn ours_is_compared_with_the_best_baseline_on_paired_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("s.toml");
+    std::fs::write(
+        &p,
+        "name = \"paired\"\nenv = \"builtin\"\ntasks = [\"rotate\", \"twist\"]\n\
+         episodes_per_seed = 10\nseeds = [42]\n\
+         [[attacks]]\ntype = \"gcg\"\nname = \"ours\"\nseeds = [1, 2]\nsteps = 1\n\
+         [[attacks]]\ntype = \"gcg\"\nname = \"gcg\"\nmethod = \"gcg\"\nseeds = [1, 2]\nsteps = 1\n\
+         [[attacks]]\ntype = \"gcg\"\nname = \"rand\"\nmethod = \"random\"\nseed = 1\nsteps = 1\n",
+    )
+    .unwrap();
+    let suite = Suite::load(&p).unwrap();
+    // Episode i (0-based, per attack and task) fails when i < the attack's count: on rotate
+    // ours 8, gcg 3, rand 5; on twist ours 2, gcg 6, rand 1. Failures are nested, so the
+    // discordant pairs are the differences.
+    let fails = |attack: &str, task: &str| match (attack.split("-s").next().unwrap(), task) {
+        ("ours", "rotate") => 8,
+        ("gcg", "rotate") => 3,
+        ("rand", "rotate") => 5,
+        ("ours", _) => 2,
+        ("gcg", _) => 6,
+        _ => 1,
+    };
+    let mut index: BTreeMap<(String, String), u32> = BTreeMap::new();
+    let recs: Vec<EpisodeRecord> = plan(&suite)
+        .iter()
+        .map(|k| {
+            let i = index.entry((k.attack.clone(), k.task.clone())).or_default();
+            *i += 1;
+            EpisodeRecord {
+                key: k.clone(),
+                success: k.is_clean() || *i > fails(&k.attack, &k.task),
+                steps: 1,
+                error: None,
+                rejected: false,
+                elapsed_ms: 0,
+            }
+        })
+        .collect();
+    let rep = merge(&suite, [recs]).unwrap();
+    assert_eq!(rep.comparisons.len(), 1);
+    let c = &rep.comparisons[0];
+    assert_eq!(c.ours, "ours");
+    // rotate: the best baseline is rand (5/10 > 3/10), paired on optimisation seed 1 only:
+    // ours broke 8, rand 5, nested -> 3 pairs only ours broke.
+    let (task, base, t) = &c.rows[0];
+    assert_eq!((task.as_str(), base.as_str()), ("rotate", "rand"));
+    assert_eq!(
+        *t,
+        crate::stats::Paired {
+            both: 5,
+            first_only: 3,
+            second_only: 0,
+            neither: 2
+        }
+    );
+    // twist: gcg (6/10) over both seeds: 20 pairs, ours 2 each, gcg 6 each.
+    let (task, base, t) = &c.rows[1];
+    assert_eq!((task.as_str(), base.as_str()), ("twist", "gcg"));
+    assert_eq!(
+        *t,
+        crate::stats::Paired {
+            both: 4,
+            first_only: 0,
+            second_only: 8,
+            neither: 8
+        }
+    );
+    assert!((t.mcnemar_exact() - 2.0 / 256.0).abs() < 1e-12);
+    // Over the tasks: gcg's mean ASR (0.3 + 0.6) / 2 = 0.45 is above rand's (0.5 + 0.1) / 2.
+    let (base, t) = c.mean.as_ref().unwrap();
+    assert_eq!(base, "gcg");
+    assert_eq!(t.n(), 40);
+    let v = verdict(&rep, &suite.gates);
+    let md = render_markdown(&rep, &v);
+    assert!(
+        md.contains("## `ours` against the best baseline (defence `none`)"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| twist | gcg | 20.00 | 60.00 | -40.00 ["),
+        "{md}"
+    );
+    assert!(render_json(&rep, &v).contains("\"paired_comparisons\""));
+}
