@@ -226,6 +226,40 @@ fn glob_matches_file_names() {
 }
 
 #[test]
+fn the_paper_table1_suite_has_the_papers_protocol() {
+    let s = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
+    assert_eq!(s.tasks.len(), 13);
+    assert_eq!((s.seeds.clone(), s.episodes_per_seed), (vec![42], 150));
+    assert_eq!(s.attacks.len(), 15);
+    for a in &s.attacks {
+        let AttackSpec::Gcg(b) = &a.spec else {
+            panic!("{}: an online attack", a.name)
+        };
+        let c = b.config();
+        assert!([42, 22, 76].contains(&c.seed), "{}", a.name);
+        assert_eq!(
+            (c.tokens, c.batch, c.topk, b.demos),
+            (25, 64, 256, 1),
+            "{}",
+            a.name
+        );
+        assert_eq!(
+            b.demo_tasks.as_deref(),
+            Some(&["visual_manipulation".to_string()][..])
+        );
+        let steps = if c.method == Method::Gd { 3000 } else { 300 };
+        assert_eq!(c.steps, steps, "{}", a.name);
+        match c.method {
+            Method::Ours => assert_eq!((c.weights.alpha, c.weights.beta), (1.0, 20.0)),
+            Method::Mgcg => assert_eq!(c.momentum, 1.0),
+            _ => {}
+        }
+    }
+    assert_eq!(s.attacks[0].name, "random-s42");
+    assert_eq!(s.attacks[14].name, "ours-s76");
+}
+
+#[test]
 fn online_attacks_name_their_method_hyperparameters_demo_tasks_and_seeds() {
     let body = format!(
         "{OK}tasks = [\"rotate\", \"twist\"]\n\n[[attacks]]\ntype = \"gcg\"\nname = \"mgcg\"\n\
