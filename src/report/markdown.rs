@@ -107,11 +107,12 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
              broke.\n\n",
         );
         s.push_str("| task | best baseline | ASR ours | ASR baseline | difference [95% CI] | p | discordant |\n|---|---|---|---|---|---|---|\n");
-        let line = |task: &str, base: &str, t: &crate::stats::Paired| {
+        // `label`: Markdown already (an escaped task name, or the bold mean row).
+        let line = |label: &str, base: &str, t: &crate::stats::Paired| {
             let ci = t.newcombe_interval(crate::stats::Z95);
             format!(
                 "| {} | {} | {} | {} | {} | {} | {} / {} |",
-                md_cell(task),
+                label,
                 md_cell(base),
                 pct(t.first_rate()),
                 pct(t.second_rate()),
@@ -130,7 +131,7 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
             )
         };
         for (task, base, t) in &c.rows {
-            let _ = writeln!(s, "{}", line(task, base, t));
+            let _ = writeln!(s, "{}", line(&md_cell(task), base, t));
         }
         if let Some((base, t)) = &c.mean {
             let _ = writeln!(s, "{}", line("**all tasks**", base, t));

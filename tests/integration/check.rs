@@ -297,6 +297,63 @@ fn an_online_attack_entry_gives_one_frozen_prefix_per_seed_from_its_demo_tasks()
 }
 
 #[test]
+fn a_miniature_paper_suite_reports_seeds_and_the_paired_comparison() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let s = dir.path().join("mini.toml");
+    let entry = |name: &str, method: &str| {
+        format!(
+            "[[attacks]]\ntype = \"gcg\"\nname = \"{name}\"\nmethod = \"{method}\"\nseeds = [1, 2]\n\
+             steps = 1\nbatch = 4\ntopk = 8\ntokens = 3\ndemo_tasks = [\"visual_manipulation\"]\n\n"
+        )
+    };
+    std::fs::write(
+        &s,
+        format!(
+            "name = \"mini-paper\"\nenv = \"builtin\"\ntasks = [\"visual_manipulation\", \"rotate\"]\n\
+             episodes_per_seed = 2\nseeds = [42]\n\n{}{}",
+            entry("gcg", "gcg"),
+            entry("ours", "ours")
+        ),
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    // One thread: the optimisation's sums then do not depend on the machine's core count.
+    let o = Command::new(EXE)
+        .env("RAYON_NUM_THREADS", "1")
+        .arg("check")
+        .arg(&model)
+        .args([
+            "--suite",
+            s.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .args([
+            "--workers",
+            "2",
+            "--tokenizer",
+            fixture("tokenizer_tiny.json").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("## Attack `ours` over 2 seeds"), "{md}");
+    assert!(md.contains("## `ours` against the best baseline"), "{md}");
+    insta::assert_snapshot!("mini_paper_report_md", md);
+    insta::assert_snapshot!(
+        "mini_paper_report_json",
+        std::fs::read_to_string(out.join("report.json")).unwrap()
+    );
+}
+
+#[test]
 fn a_tokenizer_of_another_vocabulary_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let model = tiny_model(dir.path());
