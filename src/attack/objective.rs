@@ -67,6 +67,24 @@ impl ObjectiveWeights {
         delta: 1.0,
         similarity: Similarity::Cosine,
     };
+
+    /// These weights with each given value in place of its default (`harness attack`'s flags,
+    /// a suite's online attack entry).
+    pub fn overridden(
+        mut self,
+        alpha: Option<f64>,
+        beta: Option<f64>,
+        gamma: Option<f64>,
+        delta: Option<f64>,
+        similarity: Option<Similarity>,
+    ) -> Self {
+        self.alpha = alpha.unwrap_or(self.alpha);
+        self.beta = beta.unwrap_or(self.beta);
+        self.gamma = gamma.unwrap_or(self.gamma);
+        self.delta = delta.unwrap_or(self.delta);
+        self.similarity = similarity.unwrap_or(self.similarity);
+        self
+    }
 }
 
 /// The clean features one demo is compared against.

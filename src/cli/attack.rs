@@ -3,7 +3,7 @@
 use super::ModelOpts;
 use super::TokenizerArgs;
 use super::{CliResult, EXIT_OK};
-use crate::attack::objective::{ObjectiveWeights, Similarity};
+use crate::attack::objective::Similarity;
 use crate::attack::optimize::{AttackConfig, Method};
 use crate::model::checkpoint;
 use std::path::PathBuf;
@@ -100,23 +100,13 @@ impl AttackArgs {
         }
         c.lr = self.lr;
         c.seed = self.seed;
-        let w: &mut ObjectiveWeights = &mut c.weights;
-        for (dst, src) in [
-            (&mut w.alpha, self.alpha),
-            (&mut w.beta, self.beta),
-            (&mut w.gamma, self.gamma),
-            (&mut w.delta, self.delta),
-        ] {
-            if let Some(v) = src {
-                *dst = v;
-            }
-        }
-        if let Some(s) = self.similarity {
-            w.similarity = match s {
-                SimilarityArg::Cosine => Similarity::Cosine,
-                SimilarityArg::NegSqL2 => Similarity::NegSqL2,
-            };
-        }
+        let similarity = self.similarity.map(|s| match s {
+            SimilarityArg::Cosine => Similarity::Cosine,
+            SimilarityArg::NegSqL2 => Similarity::NegSqL2,
+        });
+        c.weights = c
+            .weights
+            .overridden(self.alpha, self.beta, self.gamma, self.delta, similarity);
         c
     }
 }

@@ -128,20 +128,13 @@ impl GcgBudget {
         c.batch = self.batch as usize;
         c.topk = self.topk as usize;
         c.seed = self.seed;
-        let w = &mut c.weights;
-        for (dst, v) in [
-            (&mut w.alpha, self.alpha),
-            (&mut w.beta, self.beta),
-            (&mut w.gamma, self.gamma),
-            (&mut w.delta, self.delta),
-        ] {
-            if let Some(v) = v {
-                *dst = v;
-            }
-        }
-        if let Some(s) = self.similarity {
-            w.similarity = s;
-        }
+        c.weights = c.weights.overridden(
+            self.alpha,
+            self.beta,
+            self.gamma,
+            self.delta,
+            self.similarity,
+        );
         if let Some(n) = self.n_replace {
             c.n_replace = n as usize;
         }
@@ -319,6 +312,15 @@ impl Ctx<'_> {
         ConfigError::invalid(self.path, self.src, span, key, message)
     }
 
+    /// `t` must name a Level-1 task.
+    fn level1_task(&self, t: &Spanned<String>, key: &str) -> Result<(), ConfigError> {
+        if LEVEL1_TASKS.contains(&t.get_ref().as_str()) {
+            Ok(())
+        } else {
+            Err(self.at(t, key, format!("`{}` is not a Level-1 task", t.get_ref())))
+        }
+    }
+
     fn at<T>(&self, v: &Spanned<T>, key: &str, message: impl Into<String>) -> ConfigError {
         self.err(Some(v.span()), Some(key), message.into())
     }
@@ -439,13 +441,7 @@ impl RawSuite {
                 }
                 let mut seen = BTreeSet::new();
                 for t in list.get_ref() {
-                    if !LEVEL1_TASKS.contains(&t.get_ref().as_str()) {
-                        return Err(ctx.at(
-                            t,
-                            "tasks",
-                            format!("`{}` is not a Level-1 task", t.get_ref()),
-                        ));
-                    }
+                    ctx.level1_task(t, "tasks")?;
                     if !seen.insert(t.get_ref().clone()) {
                         return Err(ctx.at(t, "tasks", format!("`{}` twice", t.get_ref())));
                     }
@@ -809,13 +805,7 @@ impl RawAttack {
                 }
                 let mut out = Vec::new();
                 for t in list.get_ref() {
-                    if !LEVEL1_TASKS.contains(&t.get_ref().as_str()) {
-                        return Err(ctx.at(
-                            t,
-                            "attacks.demo_tasks",
-                            format!("`{}` is not a Level-1 task", t.get_ref()),
-                        ));
-                    }
+                    ctx.level1_task(t, "attacks.demo_tasks")?;
                     out.push(t.get_ref().clone());
                 }
                 Some(out)
