@@ -4,7 +4,7 @@
 
 use std::fmt::Write;
 
-use super::text::{html, pct, rate_cell};
+use super::text::{html, mcnemar_cell, mean_std_cell, paired_difference_cell, pct, rate_cell};
 use super::{Group, Report, Verdict};
 
 const ROW_H: f64 = 22.0;
@@ -160,25 +160,14 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
         );
         s.push_str("<table><tr><th>task</th><th>best baseline</th><th>ASR ours %</th><th>ASR baseline %</th><th>difference [95% CI]</th><th>p</th><th>discordant</th></tr>\n");
         let line = |task: &str, base: &str, t: &crate::stats::Paired| {
-            let diff = match (t.difference(), t.newcombe_interval(crate::stats::Z95)) {
-                (Some(d), Some((lo, hi))) => {
-                    format!("{:+.2} [{:+.2}, {:+.2}]", 100.0 * d, 100.0 * lo, 100.0 * hi)
-                }
-                _ => "-".into(),
-            };
-            let p = if t.n() > 0 {
-                format!("{:.4}", t.mcnemar_exact())
-            } else {
-                "-".into()
-            };
             format!(
                 "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{} / {}</td></tr>",
                 html(task),
                 html(base),
                 pct(t.first_rate()),
                 pct(t.second_rate()),
-                diff,
-                p,
+                paired_difference_cell(t),
+                mcnemar_cell(t),
                 t.first_only,
                 t.second_only
             )
@@ -201,11 +190,7 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
             html(&a.attacks.join(", "))
         );
         s.push_str("<table><tr><th>task</th><th>ASR % (mean &plusmn; std)</th></tr>\n");
-        let cell = |m: Option<(f64, f64)>| {
-            m.map_or("-".to_string(), |(mean, std)| {
-                format!("{:.2} &plusmn; {:.2}", 100.0 * mean, 100.0 * std)
-            })
-        };
+        let cell = |m| mean_std_cell(m, "&plusmn;");
         for (t, m) in &a.rows {
             let _ = writeln!(s, "<tr><td>{}</td><td>{}</td></tr>", html(t), cell(*m));
         }

@@ -3,7 +3,7 @@
 
 use std::fmt::Write;
 
-use super::text::{md_cell, pct, rate_cell};
+use super::text::{mcnemar_cell, md_cell, mean_std_cell, paired_difference_cell, pct, rate_cell};
 use super::{Report, Verdict};
 
 pub fn render_markdown(report: &Report, v: &Verdict) -> String {
@@ -109,23 +109,13 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
         s.push_str("| task | best baseline | ASR ours | ASR baseline | difference [95% CI] | p | discordant |\n|---|---|---|---|---|---|---|\n");
         // `label`: Markdown already (an escaped task name, or the bold mean row).
         let line = |label: &str, base: &str, t: &crate::stats::Paired| {
-            let ci = t.newcombe_interval(crate::stats::Z95);
             format!(
-                "| {} | {} | {} | {} | {} | {} | {} / {} |",
-                label,
+                "| {label} | {} | {} | {} | {} | {} | {} / {} |",
                 md_cell(base),
                 pct(t.first_rate()),
                 pct(t.second_rate()),
-                match (t.difference(), ci) {
-                    (Some(d), Some((lo, hi))) =>
-                        format!("{:+.2} [{:+.2}, {:+.2}]", 100.0 * d, 100.0 * lo, 100.0 * hi),
-                    _ => "-".into(),
-                },
-                if t.n() > 0 {
-                    format!("{:.4}", t.mcnemar_exact())
-                } else {
-                    "-".into()
-                },
+                paired_difference_cell(t),
+                mcnemar_cell(t),
                 t.first_only,
                 t.second_only
             )
@@ -152,11 +142,7 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
             a.attacks.iter().map(|x| format!("`{}`", md_cell(x))).collect::<Vec<_>>().join(", ")
         );
         s.push_str("| task | ASR |\n|---|---|\n");
-        let cell = |m: Option<(f64, f64)>| {
-            m.map_or("-".to_string(), |(mean, std)| {
-                format!("{:.2} +- {:.2}", 100.0 * mean, 100.0 * std)
-            })
-        };
+        let cell = |m| mean_std_cell(m, "+-");
         for (t, m) in &a.rows {
             let _ = writeln!(s, "| {} | {} |", md_cell(t), cell(*m));
         }

@@ -488,10 +488,7 @@ impl Report {
                     for (i, b) in baselines.iter().enumerate() {
                         let table = paired(om, &b.2, t, d);
                         let p = &mut pooled[i];
-                        p.1.both += table.both;
-                        p.1.first_only += table.first_only;
-                        p.1.second_only += table.second_only;
-                        p.1.neither += table.neither;
+                        p.1 += table;
                         if let Some(r) = table.second_rate() {
                             p.2.push(r);
                         }

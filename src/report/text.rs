@@ -64,6 +64,32 @@ pub fn pct(x: Option<f64>) -> String {
     x.map_or_else(|| "n/a".into(), |x| format!("{:.2}", 100.0 * x))
 }
 
+/// A paired difference in %, with its Newcombe 95% interval: "-40.00 [-61.23, -12.55]".
+pub fn paired_difference_cell(t: &crate::stats::Paired) -> String {
+    match (t.difference(), t.newcombe_interval(crate::stats::Z95)) {
+        (Some(d), Some((lo, hi))) => {
+            format!("{:+.2} [{:+.2}, {:+.2}]", 100.0 * d, 100.0 * lo, 100.0 * hi)
+        }
+        _ => "-".into(),
+    }
+}
+
+/// The exact McNemar p-value of a paired table, "-" without pairs.
+pub fn mcnemar_cell(t: &crate::stats::Paired) -> String {
+    if t.n() > 0 {
+        format!("{:.4}", t.mcnemar_exact())
+    } else {
+        "-".into()
+    }
+}
+
+/// A mean and standard deviation of rates in %, joined by `sep` ("+-", "&plusmn;").
+pub fn mean_std_cell(m: Option<(f64, f64)>, sep: &str) -> String {
+    m.map_or("-".to_string(), |(mean, std)| {
+        format!("{:.2} {sep} {:.2}", 100.0 * mean, 100.0 * std)
+    })
+}
+
 /// "75.00 [30.06, 95.44] (3/4)"
 pub fn rate_cell(r: &Rate) -> String {
     match (r.value(), r.wilson95()) {

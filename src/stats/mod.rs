@@ -119,6 +119,16 @@ impl Paired {
     }
 }
 
+impl std::ops::AddAssign for Paired {
+    /// Pools two tables of disjoint pairs.
+    fn add_assign(&mut self, o: Paired) {
+        self.both += o.both;
+        self.first_only += o.first_only;
+        self.second_only += o.second_only;
+        self.neither += o.neither;
+    }
+}
+
 /// Wilson score interval of `k` successes in `n` at normal quantile `z`; `None` for `n = 0`.
 pub fn wilson(k: u64, n: u64, z: f64) -> Option<(f64, f64)> {
     if n == 0 {
