@@ -143,11 +143,6 @@ impl<'a> Scope<'a> {
         self.weights.contains(&self.key(name))
     }
 
-    /// The tensor `name`, any shape.
-    pub fn any(&self, name: &str) -> Result<Tensor> {
-        self.weights.any(&self.key(name))
-    }
-
     /// The tensor `name`, which must have `shape`.
     pub fn get(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
         self.weights.get(&self.key(name), shape)
@@ -156,11 +151,6 @@ impl<'a> Scope<'a> {
     /// The tensor `name`, which must have `rank` dims, with its dims.
     pub fn ranked(&self, name: &str, rank: usize) -> Result<(Tensor, Vec<usize>)> {
         self.weights.ranked(&self.key(name), rank)
-    }
-
-    /// The dims of `name` without taking it.
-    pub fn dims(&self, name: &str) -> Result<Vec<usize>> {
-        self.weights.dims(&self.key(name))
     }
 
     /// A torch `nn.Linear(inp, out)` here: `weight` (out, inp) and `bias` (out).
