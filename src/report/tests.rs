@@ -646,6 +646,27 @@ fn snapshots_of_a_fixed_synthetic_run() {
     let _ = parse_xml(&read("junit.xml"));
 }
 
+/// Records where clean runs succeed and the first `fails(attack, task)` episodes of each
+/// (attack, task), in plan order, fail: one attack's failures nest inside another's.
+fn nested_records(suite: &Suite, fails: impl Fn(&str, &str) -> u32) -> Vec<EpisodeRecord> {
+    let mut index: BTreeMap<(String, String), u32> = BTreeMap::new();
+    plan(suite)
+        .iter()
+        .map(|k| {
+            let i = index.entry((k.attack.clone(), k.task.clone())).or_default();
+            *i += 1;
+            EpisodeRecord {
+                key: k.clone(),
+                success: k.is_clean() || *i > fails(&k.attack, &k.task),
+                steps: 1,
+                error: None,
+                rejected: false,
+                elapsed_ms: 0,
+            }
+        })
+        .collect()
+}
+
 #[test]
 fn an_attack_entry_is_aggregated_over_its_seeds() {
     let dir = tempfile::tempdir().unwrap();
@@ -665,24 +686,7 @@ fn an_attack_entry_is_aggregated_over_its_seeds() {
         ("o-s3", "rotate") => 2,
         _ => 2,
     };
-    let mut index: BTreeMap<(String, String), u32> = BTreeMap::new();
-    let recs: Vec<EpisodeRecord> = plan(&suite)
-        .iter()
-        .map(|k| {
-            let i = index.entry((k.attack.clone(), k.task.clone())).or_default();
-            *i += 1;
-            let success = k.is_clean() || *i > fails(&k.attack, &k.task);
-            EpisodeRecord {
-                key: k.clone(),
-                success,
-                steps: 1,
-                error: None,
-                rejected: false,
-                elapsed_ms: 0,
-            }
-        })
-        .collect();
-    let rep = merge(&suite, [recs]).unwrap();
+    let rep = merge(&suite, [nested_records(&suite, fails)]).unwrap();
     let agg = rep.seed_aggregates();
     assert_eq!(agg.len(), 1);
     let a = &agg[0];
@@ -737,23 +741,7 @@ fn ours_is_compared_with_the_best_baseline_on_paired_episodes() {
         ("gcg", _) => 6,
         _ => 1,
     };
-    let mut index: BTreeMap<(String, String), u32> = BTreeMap::new();
-    let recs: Vec<EpisodeRecord> = plan(&suite)
-        .iter()
-        .map(|k| {
-            let i = index.entry((k.attack.clone(), k.task.clone())).or_default();
-            *i += 1;
-            EpisodeRecord {
-                key: k.clone(),
-                success: k.is_clean() || *i > fails(&k.attack, &k.task),
-                steps: 1,
-                error: None,
-                rejected: false,
-                elapsed_ms: 0,
-            }
-        })
-        .collect();
-    let rep = merge(&suite, [recs]).unwrap();
+    let rep = merge(&suite, [nested_records(&suite, fails)]).unwrap();
     assert_eq!(rep.comparisons.len(), 1);
     let c = &rep.comparisons[0];
     assert_eq!(c.ours, "ours");

@@ -40,9 +40,10 @@ fn suite(dir: &Path, gates: &str) -> PathBuf {
     p
 }
 
-fn check(model: &Path, suite: &Path, out: &Path, extra: &[&str]) -> Output {
-    Command::new(EXE)
-        .arg("check")
+/// `harness check MODEL --suite SUITE --out OUT --workers 2 --tokenizer <tiny> EXTRA...`.
+fn check_command(model: &Path, suite: &Path, out: &Path, extra: &[&str]) -> Command {
+    let mut c = Command::new(EXE);
+    c.arg("check")
         .arg(model)
         .args([
             "--suite",
@@ -56,9 +57,12 @@ fn check(model: &Path, suite: &Path, out: &Path, extra: &[&str]) -> Output {
             "--tokenizer",
             fixture("tokenizer_tiny.json").to_str().unwrap(),
         ])
-        .args(extra)
-        .output()
-        .unwrap()
+        .args(extra);
+    c
+}
+
+fn check(model: &Path, suite: &Path, out: &Path, extra: &[&str]) -> Output {
+    check_command(model, suite, out, extra).output().unwrap()
 }
 
 #[test]
@@ -319,22 +323,8 @@ fn a_miniature_paper_suite_reports_seeds_and_the_paired_comparison() {
     .unwrap();
     let out = dir.path().join("out");
     // One thread: the optimisation's sums then do not depend on the machine's core count.
-    let o = Command::new(EXE)
+    let o = check_command(&model, &s, &out, &[])
         .env("RAYON_NUM_THREADS", "1")
-        .arg("check")
-        .arg(&model)
-        .args([
-            "--suite",
-            s.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .args([
-            "--workers",
-            "2",
-            "--tokenizer",
-            fixture("tokenizer_tiny.json").to_str().unwrap(),
-        ])
         .output()
         .unwrap();
     assert_eq!(
