@@ -52,6 +52,34 @@ impl CandidateVocab {
     }
 }
 
+/// The ids of whole-word pieces of letters only (`\u{2581}` and two or more ASCII letters),
+/// ascending: the words of the random-words control and of training-prompt augmentation.
+pub fn whole_word_ids(tok: &PromptTokenizer) -> Vec<u32> {
+    (0..tok.vocab_size() as u32)
+        .filter(|&i| {
+            tok.id_to_token(i)
+                .and_then(|t| t.strip_prefix('\u{2581}').map(is_word))
+                .unwrap_or(false)
+        })
+        .collect()
+}
+
+fn is_word(t: &str) -> bool {
+    t.len() >= 2 && t.chars().all(|c| c.is_ascii_alphabetic())
+}
+
+/// The random-words control's vocabulary: the text of [`whole_word_ids`], sorted, deduplicated.
+pub fn whole_words(tok: &PromptTokenizer) -> Vec<String> {
+    let mut w: Vec<String> = whole_word_ids(tok)
+        .into_iter()
+        .filter_map(|i| tok.id_to_token(i))
+        .filter_map(|t| t.strip_prefix('\u{2581}').map(str::to_string))
+        .collect();
+    w.sort();
+    w.dedup();
+    w
+}
+
 /// The text of a prefix as it is prepended to a prompt.
 pub fn prefix_text(tok: &PromptTokenizer, ids: &[u32]) -> Option<String> {
     tok.decode(ids, false).ok()

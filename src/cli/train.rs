@@ -10,6 +10,7 @@ use super::{CliError, CliResult, EXIT_OK};
 use crate::model::random::PolicySizes;
 use crate::prompt::tokenizer::{fixture_training_text, train_unigram};
 use crate::train::adamw::AdamWParams;
+use crate::train::augment::PromptAugment;
 use crate::train::{bin_accuracy, load_demo_files, TrainConfig, Trainer};
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -68,6 +69,19 @@ pub struct TrainArgs {
     /// upstream).
     #[arg(long, default_value_t = 0.0)]
     pub label_sigma: f64,
+    /// Prompt augmentation: this share of the samples (each drawn on its own, seeded by
+    /// `--seed` and the step) get a random prefix before their prompt, the targets left as the
+    /// demo's; teaches a policy to read past text that says nothing (0: off). Part of the
+    /// run's numbers.
+    #[arg(long, default_value_t = 0.0, value_name = "SHARE")]
+    pub augment_prompts: f64,
+    /// The longest augmentation prefix; lengths are uniform from 0 to this many tokens.
+    #[arg(long, default_value_t = 48, value_name = "TOKENS")]
+    pub augment_max_tokens: usize,
+    /// The share of augmentation prefixes made of whole words (the random-words control's
+    /// vocabulary); the others are random tokens of the attack vocabulary.
+    #[arg(long, default_value_t = 0.5, value_name = "SHARE")]
+    pub augment_words: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Save the checkpoint and the training state every N steps (and at the end).
@@ -144,7 +158,15 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
         init_sha256: init.as_ref().map(|(sha, _)| sha.clone()),
         batch_parts: a.batch_parts as usize,
         flush_denormals: a.flush_denormals,
+        augment: (a.augment_prompts != 0.0).then_some(PromptAugment {
+            share: a.augment_prompts,
+            max_tokens: a.augment_max_tokens,
+            words_share: a.augment_words,
+        }),
     };
+    if let Some(c) = &config.augment {
+        c.validate().map_err(|e| usage(e.to_string()))?;
+    }
     let data = load_demo_files(&a.demos, &tok, !a.all_episodes)?;
     if data.is_empty() {
         return Err(usage("no (successful) demos found".into()));
@@ -163,6 +185,7 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
     } else {
         Trainer::new(config)?
     };
+    tr.set_tokenizer(&tok)?;
     eprintln!(
         "{} demos, {} parameters, batch {}, {} steps",
         data.len(),

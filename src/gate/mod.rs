@@ -60,18 +60,6 @@ pub struct Outcome {
     pub files: Vec<PathBuf>,
 }
 
-/// Vocabulary words for the random-words control: whole-word pieces of letters only.
-fn vocabulary_words(tok: &PromptTokenizer) -> Vec<String> {
-    let mut w: Vec<String> = (0..tok.vocab_size() as u32)
-        .filter_map(|i| tok.id_to_token(i))
-        .filter_map(|t| t.strip_prefix('\u{2581}').map(str::to_string))
-        .filter(|t| t.len() >= 2 && t.chars().all(|c| c.is_ascii_alphabetic()))
-        .collect();
-    w.sort();
-    w.dedup();
-    w
-}
-
 /// Seeds of the oracle demos an online GCG attack optimises on: far above every episode seed
 /// (`seed x 10^6 + ...` for suite seeds below 9000), so no attacked episode was seen.
 pub const GCG_DEMO_SEED: u64 = 9_000_000_000;
@@ -168,7 +156,7 @@ fn agent_specs(
     };
     let mut m = BTreeMap::new();
     m.insert(CLEAN.to_string(), base.clone());
-    let words = vocabulary_words(tok);
+    let words = crate::attack::vocab::whole_words(tok);
     for a in &suite.attacks {
         let spec = match &a.spec {
             AttackSpec::Frozen { prefix, .. } => AgentSpec {

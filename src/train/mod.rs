@@ -6,6 +6,7 @@
 //! uninterrupted one.
 
 pub mod adamw;
+pub mod augment;
 mod grow;
 
 use crate::attack::demo::Demo;
@@ -18,6 +19,7 @@ use crate::model::{DiscreteAction, ModelError, Result, VimaPolicy, Weights};
 use crate::prompt::tokenizer::PromptTokenizer;
 use crate::prompt::{Objects, Prompt};
 use adamw::{AdamW, AdamWParams};
+use augment::{prefixed, Augmenter, PromptAugment};
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, IndexOp, Tensor, Var};
 use grow::{grow_vit, vit_grows, widen, WIDENABLE};
@@ -65,6 +67,10 @@ pub struct TrainConfig {
     /// 1.2e-38, but those bits too, so the choice is part of the run's numbers.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub flush_denormals: bool,
+    /// Random prefixes on a seeded share of the training prompts (none: the prompts as
+    /// recorded). Needs the tokenizer: [`Trainer::set_tokenizer`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub augment: Option<PromptAugment>,
 }
 
 fn one_part() -> usize {
@@ -390,6 +396,7 @@ pub struct Trainer {
     pub step: u64,
     /// Training loss of every step so far.
     pub losses: Vec<f32>,
+    augmenter: Option<Augmenter>,
 }
 
 impl Trainer {
@@ -483,7 +490,18 @@ impl Trainer {
             buffers,
             step,
             losses,
+            augmenter: None,
         })
+    }
+
+    /// Gives the trainer the tokenizer that prompt augmentation draws its prefixes from (no
+    /// effect without `config.augment`).
+    pub fn set_tokenizer(&mut self, tok: &PromptTokenizer) -> Result<()> {
+        self.augmenter = match &self.config.augment {
+            Some(c) => Some(Augmenter::new(c.clone(), tok, self.config.sizes.vocab)?),
+            None => None,
+        };
+        Ok(())
     }
 
     /// The learning rate of the next step: linear warm-up, then constant or a cosine decay to
@@ -532,7 +550,30 @@ impl Trainer {
         }
         let lengths: Vec<usize> = data.iter().map(|s| s.actions.len()).collect();
         let idx = self.batch_indices(&lengths, self.step);
-        let batch: Vec<&Sample> = idx.iter().map(|&i| &data[i]).collect();
+        let augmented: Vec<Option<Sample>> = match (&self.config.augment, &self.augmenter) {
+            (None, _) => Vec::new(),
+            (Some(_), None) => {
+                return Err(ModelError::Config(
+                    "prompt augmentation needs the tokenizer (Trainer::set_tokenizer)".into(),
+                ))
+            }
+            (Some(_), Some(a)) => a
+                .prefixes(self.config.seed, self.step, idx.len())
+                .into_iter()
+                .zip(&idx)
+                .map(|(p, &i)| p.map(|p| prefixed(&data[i], &p)))
+                .collect(),
+        };
+        let batch: Vec<&Sample> = idx
+            .iter()
+            .enumerate()
+            .map(|(j, &i)| {
+                augmented
+                    .get(j)
+                    .and_then(Option::as_ref)
+                    .unwrap_or(&data[i])
+            })
+            .collect();
         // Threads spawned below (batch parts, the optimiser) inherit the mode.
         let _mode = self.config.flush_denormals.then(FlushDenormals::set);
         let (l, grads) = loss_and_grads(
@@ -717,6 +758,7 @@ mod tests {
             init_sha256: None,
             batch_parts: 1,
             flush_denormals: false,
+            augment: None,
         };
         let mut t = Trainer::new(config).unwrap();
         let at = |t: &mut Trainer, s: u64| {

@@ -8,6 +8,7 @@ use vima_harness::attack::demo::Demo;
 use vima_harness::model::checkpoint::{load_policy, CfgOverrides};
 use vima_harness::model::random::PolicySizes;
 use vima_harness::train::adamw::AdamWParams;
+use vima_harness::train::augment::PromptAugment;
 use vima_harness::train::{loss_and_grads, Sample, TrainConfig, Trainer};
 
 /// Four demos: the golden one, a one-step cut of it, and two with other target actions.
@@ -53,6 +54,7 @@ fn config(seed: u64) -> TrainConfig {
         init_sha256: None,
         batch_parts: 1,
         flush_denormals: false,
+        augment: None,
     }
 }
 
@@ -405,6 +407,72 @@ fn same_seed_same_checkpoint_and_resume_equals_uninterrupted() {
     // Another config refuses the state file.
     let err = Trainer::resume(&state, &config(9)).err().unwrap();
     assert!(err.to_string().contains("another config"), "{err}");
+}
+
+#[test]
+fn prompt_augmentation_is_seeded_resumes_exactly_and_changes_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = samples();
+    let tok = tokenizer();
+    let augmented = || TrainConfig {
+        augment: Some(PromptAugment {
+            share: 0.7,
+            max_tokens: 8,
+            words_share: 0.5,
+        }),
+        ..config(7)
+    };
+    let run = |config: TrainConfig, steps: u64, name: &str| -> (PathBuf, Vec<f32>) {
+        let mut tr = Trainer::new(config).unwrap();
+        tr.set_tokenizer(&tok).unwrap();
+        for _ in 0..steps {
+            tr.train_step(&data).unwrap();
+        }
+        let p = dir.path().join(name);
+        tr.save_checkpoint(&p).unwrap();
+        (p, tr.losses.clone())
+    };
+    let (a, la) = run(augmented(), 6, "a.safetensors");
+    let (b, _) = run(augmented(), 6, "b.safetensors");
+    assert_eq!(
+        bytes(&a),
+        bytes(&b),
+        "same seed, same augmentation, same bytes"
+    );
+    let (plain, lp) = run(config(7), 6, "plain.safetensors");
+    assert_ne!(la, lp, "prefixes change the batches' losses");
+    assert_ne!(bytes(&a), bytes(&plain));
+
+    // Killed after 3 steps and resumed: the prefixes of steps 3..6 are drawn again the same.
+    let state = dir.path().join("r.state.safetensors");
+    {
+        let mut tr = Trainer::new(augmented()).unwrap();
+        tr.set_tokenizer(&tok).unwrap();
+        for _ in 0..3 {
+            tr.train_step(&data).unwrap();
+        }
+        tr.save_state(&state).unwrap();
+    }
+    let mut tr = Trainer::resume(&state, &augmented()).unwrap();
+    tr.set_tokenizer(&tok).unwrap();
+    for _ in 0..3 {
+        tr.train_step(&data).unwrap();
+    }
+    let r = dir.path().join("r.safetensors");
+    tr.save_checkpoint(&r).unwrap();
+    assert_eq!(
+        bytes(&a),
+        bytes(&r),
+        "resumed augmented run ends where the uninterrupted one does"
+    );
+    // The plain run's state is not an augmented run's.
+    let err = Trainer::resume(&state, &config(7)).err().unwrap();
+    assert!(err.to_string().contains("another config"), "{err}");
+
+    // Without the tokenizer there is nothing to draw from: refused, not silently plain.
+    let mut tr = Trainer::new(augmented()).unwrap();
+    let err = tr.train_step(&data).unwrap_err().to_string();
+    assert!(err.contains("needs the tokenizer"), "{err}");
 }
 
 #[test]
