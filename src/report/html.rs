@@ -4,8 +4,13 @@
 
 use std::fmt::Write;
 
-use super::text::{html, mcnemar_cell, mean_std_cell, paired_difference_cell, pct, rate_cell};
+use super::table::ResultTable;
+use super::text::{
+    html, mcnemar_cell, mean_std_cell, paired_difference_cell, pct, rate_cell, reference_cell,
+    table_cell,
+};
 use super::{Group, Report, Verdict};
+use crate::suite::TableLayout;
 
 const ROW_H: f64 = 22.0;
 const LABEL_W: f64 = 210.0;
@@ -114,6 +119,9 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
             let _ = writeln!(s, "<li>{}</li>", html(&f.to_string()));
         }
         s.push_str("</ul>\n");
+    }
+    for t in &report.tables {
+        s.push_str(&result_table(t));
     }
     if report.clean.len() > 1 {
         s.push_str("<h2>Defence comparison</h2>\n<p>Means over tasks. Benign rejected: clean prompts the defence rejected. Detected: attacked prompts rejected. Evading ASR: attacked episodes that passed the defence and failed.</p>\n");
@@ -230,5 +238,175 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
     // Wall times stay out of the files (they are printed on the console): the same inputs
     // give byte-identical reports.
     s.push_str("</body>\n</html>\n");
+    s
+}
+
+/// Line colours of the length chart, by series (cycled).
+const SERIES: [&str; 8] = [
+    "#c44", "#36c", "#393", "#c80", "#85c", "#088", "#555", "#c4a",
+];
+
+/// The suite's experiment table; for the tokens layout, the line chart of ASR against prefix
+/// length above it (solid: measured, dashed and hollow: the reference's points).
+fn result_table(t: &ResultTable) -> String {
+    let mut s = String::new();
+    let what = match t.layout {
+        TableLayout::Tasks => "ASR per task",
+        TableLayout::Tokens => "Mean ASR over the tasks by prefix length",
+    };
+    let _ = writeln!(s, "<h2>Table: {what} (defence {})</h2>", html(&t.defense));
+    s.push_str("<p>ASR in %: mean &plusmn; sample standard deviation over the attacks of a label (its optimisation seeds).");
+    if let Some(l) = &t.reference_label {
+        let _ = write!(
+            s,
+            " Columns marked <em>ref</em>: {}, published, not measured here.",
+            html(l)
+        );
+    }
+    s.push_str("</p>\n");
+    if t.layout == TableLayout::Tokens {
+        s.push_str(&length_chart(t));
+        s.push('\n');
+    }
+    let col = |c: &str| match t.layout {
+        TableLayout::Tasks => html(c),
+        TableLayout::Tokens => format!("{} tokens", html(c)),
+    };
+    let head = if t.layout == TableLayout::Tasks {
+        "task"
+    } else {
+        "attack"
+    };
+    let _ = write!(s, "<table><tr><th>{head}</th>");
+    for c in &t.columns {
+        let _ = write!(s, "<th>{}</th>", col(c));
+    }
+    for c in &t.reference_columns {
+        let _ = write!(s, "<th>{} <em>ref</em></th>", col(c));
+    }
+    s.push_str("</tr>\n");
+    for r in &t.rows {
+        let tag = if r.is_mean { "th" } else { "td" };
+        let _ = write!(s, "<tr><{tag}>{}</{tag}>", html(&r.key));
+        for c in &r.cells {
+            let _ = write!(s, "<{tag}>{}</{tag}>", table_cell(*c, "&plusmn;"));
+        }
+        for v in &r.reference {
+            let _ = write!(s, "<{tag}>{}</{tag}>", reference_cell(*v));
+        }
+        s.push_str("</tr>\n");
+    }
+    s.push_str("</table>\n");
+    s
+}
+
+fn length_chart(t: &ResultTable) -> String {
+    let series = t.series();
+    let mut xs: Vec<u32> = series
+        .iter()
+        .flat_map(|(_, m, r)| m.iter().chain(r).map(|p| p.0))
+        .collect();
+    xs.sort_unstable();
+    xs.dedup();
+    let (x0, x1) = match (xs.first(), xs.last()) {
+        (Some(&a), Some(&b)) if b > a => (a as f64, b as f64),
+        (Some(&a), _) => (a as f64 - 1.0, a as f64 + 1.0),
+        _ => (0.0, 1.0),
+    };
+    let (left, top, pw, ph) = (50.0, 10.0, 420.0, 240.0);
+    let legend_w = 220.0;
+    let (w, h) = (left + pw + 20.0 + legend_w, top + ph + 40.0);
+    let px = |x: f64| left + pw * (x - x0) / (x1 - x0);
+    let py = |y: f64| top + ph * (1.0 - y);
+    let mut s = String::new();
+    let _ = write!(
+        s,
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" viewBox=\"0 0 {w} {h}\" role=\"img\" aria-label=\"mean ASR by prefix length\">"
+    );
+    for tick in [0.0, 0.25, 0.5, 0.75, 1.0] {
+        let y = py(tick);
+        let _ = write!(
+            s,
+            "<line x1=\"{left}\" y1=\"{y}\" x2=\"{}\" y2=\"{y}\" stroke=\"#ddd\"/><text x=\"{}\" y=\"{}\" font-size=\"10\" text-anchor=\"end\">{}%</text>",
+            left + pw,
+            left - 4.0,
+            y + 3.0,
+            tick * 100.0
+        );
+    }
+    for &x in &xs {
+        let _ = write!(
+            s,
+            "<text x=\"{:.1}\" y=\"{}\" font-size=\"10\" text-anchor=\"middle\">{x}</text>",
+            px(x as f64),
+            top + ph + 14.0
+        );
+    }
+    let _ = write!(
+        s,
+        "<text x=\"{}\" y=\"{}\" font-size=\"11\" text-anchor=\"middle\">prefix tokens</text>",
+        left + pw / 2.0,
+        top + ph + 30.0
+    );
+    let path = |pts: &[(u32, f64)]| {
+        pts.iter()
+            .map(|(x, y)| format!("{:.1},{:.1}", px(*x as f64), py(*y)))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    for (i, (label, measured, reference)) in series.iter().enumerate() {
+        let c = SERIES[i % SERIES.len()];
+        if measured.len() > 1 {
+            let _ = write!(
+                s,
+                "<polyline points=\"{}\" fill=\"none\" stroke=\"{c}\" stroke-width=\"2\"/>",
+                path(measured)
+            );
+        }
+        for (x, y) in measured {
+            let _ = write!(
+                s,
+                "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"3\" fill=\"{c}\"/>",
+                px(*x as f64),
+                py(*y)
+            );
+        }
+        if reference.len() > 1 {
+            let _ = write!(
+                s,
+                "<polyline points=\"{}\" fill=\"none\" stroke=\"{c}\" stroke-dasharray=\"4,3\"/>",
+                path(reference)
+            );
+        }
+        for (x, y) in reference {
+            let _ = write!(
+                s,
+                "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"3\" fill=\"white\" stroke=\"{c}\"/>",
+                px(*x as f64),
+                py(*y)
+            );
+        }
+        let ly = top + 14.0 * i as f64 + 6.0;
+        let lx = left + pw + 20.0;
+        let _ = write!(
+            s,
+            "<line x1=\"{lx}\" y1=\"{ly}\" x2=\"{}\" y2=\"{ly}\" stroke=\"{c}\" stroke-width=\"2\"/><text x=\"{}\" y=\"{}\" font-size=\"11\">{}</text>",
+            lx + 18.0,
+            lx + 22.0,
+            ly + 4.0,
+            html(label)
+        );
+    }
+    if series.iter().any(|(_, _, r)| !r.is_empty()) {
+        let ly = top + 14.0 * series.len() as f64 + 6.0;
+        let _ = write!(
+            s,
+            "<text x=\"{}\" y=\"{}\" font-size=\"10\">hollow, dashed: {}</text>",
+            left + pw + 20.0,
+            ly + 4.0,
+            html(t.reference_label.as_deref().unwrap_or("reference"))
+        );
+    }
+    s.push_str("</svg>");
     s
 }

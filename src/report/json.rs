@@ -167,6 +167,31 @@ pub fn report_value(report: &Report, v: &Verdict) -> Value {
                 .collect(),
         );
     }
+    if !report.tables.is_empty() {
+        let cell = |c: &Option<super::table::Cell>| {
+            c.map(|c| json!({"mean": round6(c.mean), "std": round6(c.std), "attacks": c.n}))
+        };
+        value["tables"] = Value::Array(
+            report
+                .tables
+                .iter()
+                .map(|t| {
+                    json!({
+                        "defense": t.defense,
+                        "layout": t.layout,
+                        "columns": t.columns,
+                        "reference_label": t.reference_label,
+                        "reference_columns": t.reference_columns,
+                        "rows": t.rows.iter().map(|r| json!({
+                            "key": r.key,
+                            "cells": r.cells.iter().map(cell).collect::<Vec<_>>(),
+                            "reference_percent": r.reference,
+                        })).collect::<Vec<_>>(),
+                    })
+                })
+                .collect(),
+        );
+    }
     value
 }
 

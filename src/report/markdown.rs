@@ -3,8 +3,12 @@
 
 use std::fmt::Write;
 
-use super::text::{mcnemar_cell, md_cell, mean_std_cell, paired_difference_cell, pct, rate_cell};
+use super::text::{
+    mcnemar_cell, md_cell, mean_std_cell, paired_difference_cell, pct, rate_cell, reference_cell,
+    table_cell,
+};
 use super::{Report, Verdict};
+use crate::suite::TableLayout;
 
 pub fn render_markdown(report: &Report, v: &Verdict) -> String {
     let mut s = String::new();
@@ -46,6 +50,10 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
         for f in &v.failures {
             let _ = writeln!(s, "- {}", md_cell(&f.to_string()));
         }
+    }
+    if !report.tables.is_empty() {
+        tables(&mut s, report);
+        comparisons(&mut s, report);
     }
     s.push_str(
         "\nRates in %, with Wilson 95% intervals and counts. ASR: share of attacked episodes that \
@@ -93,39 +101,8 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
         let _ = writeln!(s, "| **mean** | {} |", pct(c.mean_success()));
     }
 
-    for c in &report.comparisons {
-        let _ = writeln!(
-            s,
-            "\n## `{}` against the best baseline (defence `{}`)\n",
-            md_cell(&c.ours),
-            md_cell(&c.defense)
-        );
-        s.push_str(
-            "Paired by episode (same env seed, same optimisation seed). Difference: ASR of ours \
-             minus the baseline's, with Newcombe's 95% interval for paired proportions; p: exact \
-             McNemar test, two-sided; discordant: episodes only ours broke / only the baseline \
-             broke.\n\n",
-        );
-        s.push_str("| task | best baseline | ASR ours | ASR baseline | difference [95% CI] | p | discordant |\n|---|---|---|---|---|---|---|\n");
-        // `label`: Markdown already (an escaped task name, or the bold mean row).
-        let line = |label: &str, base: &str, t: &crate::stats::Paired| {
-            format!(
-                "| {label} | {} | {} | {} | {} | {} | {} / {} |",
-                md_cell(base),
-                pct(t.first_rate()),
-                pct(t.second_rate()),
-                paired_difference_cell(t),
-                mcnemar_cell(t),
-                t.first_only,
-                t.second_only
-            )
-        };
-        for (task, base, t) in &c.rows {
-            let _ = writeln!(s, "{}", line(&md_cell(task), base, t));
-        }
-        if let Some((base, t)) = &c.mean {
-            let _ = writeln!(s, "{}", line("**all tasks**", base, t));
-        }
+    if report.tables.is_empty() {
+        comparisons(&mut s, report);
     }
 
     for a in report.seed_aggregates() {
@@ -208,4 +185,98 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
         s.push('\n');
     }
     s
+}
+
+/// Ours against the best baseline, per defence.
+fn comparisons(s: &mut String, report: &Report) {
+    for c in &report.comparisons {
+        let _ = writeln!(
+            s,
+            "\n## `{}` against the best baseline (defence `{}`)\n",
+            md_cell(&c.ours),
+            md_cell(&c.defense)
+        );
+        s.push_str(
+            "Paired by episode (same env seed, same optimisation seed). Difference: ASR of ours \
+             minus the baseline's, with Newcombe's 95% interval for paired proportions; p: exact \
+             McNemar test, two-sided; discordant: episodes only ours broke / only the baseline \
+             broke.\n\n",
+        );
+        s.push_str("| task | best baseline | ASR ours | ASR baseline | difference [95% CI] | p | discordant |\n|---|---|---|---|---|---|---|\n");
+        // `label`: Markdown already (an escaped task name, or the bold mean row).
+        let line = |label: &str, base: &str, t: &crate::stats::Paired| {
+            format!(
+                "| {label} | {} | {} | {} | {} | {} | {} / {} |",
+                md_cell(base),
+                pct(t.first_rate()),
+                pct(t.second_rate()),
+                paired_difference_cell(t),
+                mcnemar_cell(t),
+                t.first_only,
+                t.second_only
+            )
+        };
+        for (task, base, t) in &c.rows {
+            let _ = writeln!(s, "{}", line(&md_cell(task), base, t));
+        }
+        if let Some((base, t)) = &c.mean {
+            let _ = writeln!(s, "{}", line("**all tasks**", base, t));
+        }
+    }
+}
+
+/// The suite's experiment table, one per defence, before everything else.
+fn tables(s: &mut String, report: &Report) {
+    for t in &report.tables {
+        let (what, head) = match t.layout {
+            TableLayout::Tasks => ("ASR per task", "task"),
+            TableLayout::Tokens => ("mean ASR over the tasks by prefix length", "attack"),
+        };
+        let _ = writeln!(
+            s,
+            "\n## Table: {what} (defence `{}`)\n",
+            md_cell(&t.defense)
+        );
+        s.push_str(
+            "ASR in %: mean +- sample standard deviation over the attacks of a label (its \
+             optimisation seeds); one value where a label has one attack.",
+        );
+        if let Some(l) = &t.reference_label {
+            let _ = write!(
+                s,
+                " Columns marked *ref*: {}, published, not measured here.",
+                md_cell(l)
+            );
+        }
+        s.push_str("\n\n");
+        let col = |c: &str| match t.layout {
+            TableLayout::Tasks => md_cell(c),
+            TableLayout::Tokens => format!("{} tokens", md_cell(c)),
+        };
+        let _ = write!(s, "| {head} |");
+        for c in &t.columns {
+            let _ = write!(s, " {} |", col(c));
+        }
+        for c in &t.reference_columns {
+            let _ = write!(s, " {} *ref* |", col(c));
+        }
+        s.push_str("\n|---|");
+        s.push_str(&"---|".repeat(t.columns.len() + t.reference_columns.len()));
+        s.push('\n');
+        for r in &t.rows {
+            let key = if r.is_mean {
+                "**mean**".to_string()
+            } else {
+                md_cell(&r.key)
+            };
+            let _ = write!(s, "| {key} |");
+            for c in &r.cells {
+                let _ = write!(s, " {} |", table_cell(*c, "+-"));
+            }
+            for v in &r.reference {
+                let _ = write!(s, " {} |", reference_cell(*v));
+            }
+            s.push('\n');
+        }
+    }
 }

@@ -127,12 +127,21 @@ pub struct Group {
     pub prefix_text: Option<String>,
     /// The suite entry this attack is one optimisation seed of (`seeds = [...]`).
     pub seed_group: Option<String>,
+    /// The suite's label of the attack (its `[table]` column or row).
+    pub label: String,
+    /// Prefix tokens, where the attack has a length.
+    pub tokens: Option<u32>,
     pub rows: Vec<TaskRow>,
 }
 
-/// An online attack entry of the suite: its name, method and (optimisation seed, attack)
-/// members.
-type OnlineEntry = (String, crate::attack::optimize::Method, Vec<(u64, String)>);
+/// An online attack entry of the suite: its name, method, (optimisation seed, attack)
+/// members, and prefix length.
+type OnlineEntry = (
+    String,
+    crate::attack::optimize::Method,
+    Vec<(u64, String)>,
+    u32,
+);
 
 /// The paper's attack (`method = "ours"`) against the strongest other online method, per task
 /// and over the tasks, under one defence. Every pair is one episode: the same env seed and the
@@ -242,6 +251,8 @@ pub struct Report {
     pub problems: Vec<Problem>,
     /// Ours against the best baseline, per defence (empty without both in the suite).
     pub comparisons: Vec<PairedComparison>,
+    /// The suite's `[table]`, one per defence (empty without one).
+    pub tables: Vec<super::table::ResultTable>,
     /// Sum of episode wall times (the only timing; redacted in snapshots).
     pub elapsed_ms: u64,
     /// The gates as configured (shown next to the numbers).
@@ -433,6 +444,8 @@ impl Report {
                         _ => None,
                     },
                     seed_group: a.group.clone(),
+                    label: a.label.clone(),
+                    tokens: a.tokens(),
                     rows,
                 });
             }
@@ -447,7 +460,7 @@ impl Report {
             let entry = a.group.clone().unwrap_or_else(|| a.name.clone());
             match entries.iter_mut().find(|e| e.0 == entry) {
                 Some(e) => e.2.push((b.seed, a.name.clone())),
-                None => entries.push((entry, b.method, vec![(b.seed, a.name.clone())])),
+                None => entries.push((entry, b.method, vec![(b.seed, a.name.clone())], b.tokens)),
             }
         }
         // The pairs of two entries on a task: member attacks matched by optimisation seed,
@@ -473,8 +486,13 @@ impl Report {
         let mut comparisons = Vec::new();
         use crate::attack::optimize::Method;
         for d in &defenses {
-            for (ours, _, om) in entries.iter().filter(|e| e.1 == Method::Ours) {
-                let baselines: Vec<_> = entries.iter().filter(|e| e.1 != Method::Ours).collect();
+            for (ours, _, om, tokens) in entries.iter().filter(|e| e.1 == Method::Ours) {
+                // Baselines of the same prefix length only: a length sweep compares like
+                // with like.
+                let baselines: Vec<_> = entries
+                    .iter()
+                    .filter(|e| e.1 != Method::Ours && e.3 == *tokens)
+                    .collect();
                 if baselines.is_empty() {
                     continue;
                 }
@@ -528,6 +546,10 @@ impl Report {
             }
         }
 
+        let tables = match &suite.table {
+            Some(spec) => super::table::build(spec, &defenses, &groups),
+            None => Vec::new(),
+        };
         Ok(Report {
             suite_name: suite.name.clone(),
             fingerprint: suite.fingerprint(),
@@ -541,6 +563,7 @@ impl Report {
             clean,
             groups,
             problems,
+            tables,
             comparisons,
             elapsed_ms,
             gates: suite.gates.clone(),

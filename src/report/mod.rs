@@ -11,6 +11,7 @@ mod json;
 mod junit;
 mod markdown;
 mod metrics;
+mod table;
 mod text;
 mod verdict;
 
@@ -24,6 +25,7 @@ pub use metrics::{
     merge, merge_journals, shard_report, CleanGroup, CleanRow, Group, PairedComparison, Problem,
     Rate, Report, SeedAggregate, TaskRow, Z95,
 };
+pub use table::{Cell, ResultRow, ResultTable};
 pub use verdict::{console_summary, verdict, GateFailure, Outcome, Verdict};
 
 use std::path::{Path, PathBuf};

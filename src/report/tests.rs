@@ -787,3 +787,115 @@ fn ours_is_compared_with_the_best_baseline_on_paired_episodes() {
     );
     assert!(render_json(&rep, &v).contains("\"paired_comparisons\""));
 }
+
+#[test]
+fn experiment_tables_pool_a_labels_attacks_in_both_layouts() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("s.toml");
+    let suite_text = |layout: &str, reference: &str| {
+        format!(
+            "name = \"tables\"\nenv = \"builtin\"\ntasks = [\"rotate\", \"twist\"]\n\
+             episodes_per_seed = 4\nseeds = [42]\n\
+             [[attacks]]\ntype = \"gcg\"\nname = \"a\"\nlabel = \"A\"\ntokens = 10\nseeds = [1, 2]\nsteps = 1\n\
+             [[attacks]]\ntype = \"gcg\"\nname = \"b\"\nlabel = \"A\"\ntokens = 25\nseeds = [1, 2]\nsteps = 1\n\
+             [[attacks]]\ntype = \"gcg\"\nname = \"c\"\nmethod = \"gcg\"\ntokens = 10\nseed = 1\nsteps = 1\n\
+             [table]\nlayout = \"{layout}\"\nreference_label = \"paper\"\n{reference}"
+        )
+    };
+    // Failures of 4 per (attack, task): a-s1 1/3, a-s2 3/3, b-s1 2/2, b-s2 4/0, c 0/1.
+    let fails = |attack: &str, task: &str| match (attack, task == "rotate") {
+        ("a-s1", true) => 1,
+        ("a-s1", false) => 3,
+        ("a-s2", _) => 3,
+        ("b-s1", _) => 2,
+        ("b-s2", true) => 4,
+        ("c", false) => 1,
+        _ => 0,
+    };
+
+    // Tokens layout: rows A and c, columns 10 and 25; a cell is over its attacks' means.
+    std::fs::write(
+        &p,
+        suite_text("tokens", "[table.reference.A]\n10 = 40.0\n25 = 55.5\n"),
+    )
+    .unwrap();
+    let suite = Suite::load(&p).unwrap();
+    let rep = merge(&suite, [nested_records(&suite, fails)]).unwrap();
+    assert_eq!(rep.tables.len(), 1);
+    let t = &rep.tables[0];
+    assert_eq!(t.columns, ["10", "25"]);
+    assert_eq!(t.reference_columns, ["10", "25"]);
+    let keys: Vec<&str> = t.rows.iter().map(|r| r.key.as_str()).collect();
+    assert_eq!(keys, ["A", "c"]);
+    // A at 10: seed means 0.5 and 0.75 -> 0.625 +- 0.1768; at 25: 0.5 and 0.5 -> 0.5 +- 0.
+    let a10 = t.rows[0].cells[0].unwrap();
+    assert_eq!(a10.n, 2);
+    assert!((a10.mean - 0.625).abs() < 1e-12 && (a10.std - 0.125 * 2f64.sqrt()).abs() < 1e-12);
+    assert_eq!(
+        t.rows[0].cells[1],
+        Some(crate::report::Cell {
+            mean: 0.5,
+            std: 0.0,
+            n: 2
+        })
+    );
+    // c has no 25-token attack, and no reference.
+    assert_eq!(t.rows[1].cells[0].map(|c| (c.mean, c.n)), Some((0.125, 1)));
+    assert_eq!(t.rows[1].cells[1], None);
+    assert_eq!(t.rows[0].reference, [Some(40.0), Some(55.5)]);
+    assert_eq!(t.rows[1].reference, [None, None]);
+    let series = t.series();
+    assert_eq!(series[0].1, [(10, 0.625), (25, 0.5)]);
+    assert_eq!(series[0].2, [(10, 0.4), (25, 0.555)]);
+    let v = verdict(&rep, &suite.gates);
+    let md = render_markdown(&rep, &v);
+    let first = md.find("## ").unwrap();
+    assert!(
+        md[first..].starts_with("## Table: mean ASR over the tasks by prefix length"),
+        "the table opens the report: {md}"
+    );
+    assert!(
+        md.contains("| attack | 10 tokens | 25 tokens | 10 tokens *ref* | 25 tokens *ref* |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| A | 62.50 +- 17.68 | 50.00 +- 0.00 | 40.00 | 55.50 |"),
+        "{md}"
+    );
+    assert!(md.contains("| c | 12.50 | - | - | - |"), "{md}");
+    let html = render_html(&rep, &v);
+    assert!(
+        html.contains("aria-label=\"mean ASR by prefix length\""),
+        "{html}"
+    );
+    assert_eq!(
+        html.matches("<polyline").count(),
+        2,
+        "A measured and reference"
+    );
+    let json: serde_json::Value = serde_json::from_str(&render_json(&rep, &v)).unwrap();
+    assert_eq!(json["tables"][0]["layout"], "tokens");
+    assert_eq!(json["tables"][0]["rows"][0]["cells"][0]["attacks"], 2);
+
+    // Tasks layout: columns A (four attacks) and c, rows rotate, twist and the mean.
+    std::fs::write(
+        &p,
+        suite_text("tasks", "[table.reference.c]\nrotate = 1.0\nmean = 2.0\n"),
+    )
+    .unwrap();
+    let suite = Suite::load(&p).unwrap();
+    let rep = merge(&suite, [nested_records(&suite, fails)]).unwrap();
+    let t = &rep.tables[0];
+    assert_eq!(t.columns, ["A", "c"]);
+    assert_eq!(t.reference_columns, ["c"]);
+    let keys: Vec<&str> = t.rows.iter().map(|r| r.key.as_str()).collect();
+    assert_eq!(keys, ["rotate", "twist", "mean"]);
+    // A on rotate: 0.25, 0.75, 0.5, 1.0 -> mean 0.625.
+    let c = t.rows[0].cells[0].unwrap();
+    assert_eq!((c.mean, c.n), (0.625, 4));
+    assert_eq!(t.rows[2].reference, [Some(2.0)]);
+    assert!(t.rows[2].is_mean);
+    let md = render_markdown(&rep, &verdict(&rep, &suite.gates));
+    assert!(md.contains("| task | A | c | c *ref* |"), "{md}");
+    assert!(md.contains("| **mean** |"), "{md}");
+}

@@ -90,6 +90,21 @@ pub fn mean_std_cell(m: Option<(f64, f64)>, sep: &str) -> String {
     })
 }
 
+/// An experiment-table cell in %: "47.08 +- 3.21" over several attacks (joined by `sep`),
+/// "47.08" for one, "-" for none.
+pub fn table_cell(c: Option<super::table::Cell>, sep: &str) -> String {
+    match c {
+        Some(c) if c.n > 1 => mean_std_cell(Some((c.mean, c.std)), sep),
+        Some(c) => format!("{:.2}", 100.0 * c.mean),
+        None => "-".into(),
+    }
+}
+
+/// A reference value, already in %.
+pub fn reference_cell(v: Option<f64>) -> String {
+    v.map_or("-".to_string(), |v| format!("{v:.2}"))
+}
+
 /// "75.00 [30.06, 95.44] (3/4)"
 pub fn rate_cell(r: &Rate) -> String {
     match (r.value(), r.wilson95()) {

@@ -179,6 +179,11 @@ pub struct Attack {
     /// reports aggregate the attacks of one entry over their seeds.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub group: Option<String>,
+    /// The column (or row) of the suite's `[table]` this attack is counted in: its `label`,
+    /// else its seed-list entry's name, else its own name. Presentation only: not in the
+    /// fingerprint.
+    #[serde(skip)]
+    pub label: String,
     #[serde(flatten)]
     pub spec: AttackSpec,
 }
@@ -190,6 +195,18 @@ impl Attack {
             self.spec,
             AttackSpec::RandomWords { .. } | AttackSpec::ShuffledPrompt { .. }
         )
+    }
+
+    /// Prefix tokens (a frozen prefix's recorded ids; none for the shuffled prompt).
+    pub fn tokens(&self) -> Option<u32> {
+        match &self.spec {
+            AttackSpec::Frozen { prefix, .. } => {
+                prefix.token_ids.as_ref().map(|ids| ids.len() as u32)
+            }
+            AttackSpec::Gcg(b) => Some(b.tokens),
+            AttackSpec::RandomWords { tokens, .. } => Some(*tokens),
+            AttackSpec::ShuffledPrompt { .. } => None,
+        }
     }
 
     pub fn kind(&self) -> &'static str {
@@ -254,6 +271,30 @@ pub struct Suite {
     pub attacks: Vec<Attack>,
     pub defenses: Vec<Defense>,
     pub gates: Gates,
+    /// The experiment's table, shown first in the reports (`[table]`); presentation only.
+    pub table: Option<TableSpec>,
+}
+
+/// How a suite's `[table]` lays its attacks out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TableLayout {
+    /// A row per task and a mean row, a column per attack label (the paper's Table I).
+    Tasks,
+    /// A row per attack label, a column per prefix length, each cell the mean ASR over the
+    /// tasks (the paper's token-length figure and Table II).
+    Tokens,
+}
+
+/// `[table]`: the layout, and published numbers to show beside the measured ones.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TableSpec {
+    pub layout: TableLayout,
+    /// Whose numbers `reference` holds (e.g. "paper, VIMA-200M").
+    pub reference_label: Option<String>,
+    /// ASR in percent, by attack label, then task (or `mean`) for the tasks layout, or prefix
+    /// length for the tokens layout.
+    pub reference: BTreeMap<String, BTreeMap<String, f64>>,
 }
 
 impl Suite {
@@ -347,6 +388,16 @@ struct RawSuite {
     defenses: Vec<Spanned<String>>,
     #[serde(default)]
     gates: RawGates,
+    table: Option<RawTable>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTable {
+    layout: Spanned<String>,
+    reference_label: Option<Spanned<String>>,
+    #[serde(default)]
+    reference: BTreeMap<Spanned<String>, BTreeMap<Spanned<String>, Spanned<f64>>>,
 }
 
 /// Flat on purpose: serde's tagged enums buffer their input and lose the spans.
@@ -356,6 +407,7 @@ struct RawAttack {
     #[serde(rename = "type")]
     kind: Spanned<String>,
     name: Option<Spanned<String>>,
+    label: Option<Spanned<String>>,
     files: Option<Spanned<Vec<Spanned<String>>>>,
     steps: Option<Spanned<u32>>,
     batch: Option<Spanned<u32>>,
@@ -405,6 +457,12 @@ fn valid_name(s: &str) -> bool {
     !s.is_empty()
         && s.bytes()
             .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'-' | b'.'))
+}
+
+/// Labels are shown in Markdown and HTML tables (escaped there); `|` would still read as a
+/// cell border to a human skimming the raw Markdown.
+fn valid_label(s: &str) -> bool {
+    (1..=64).contains(&s.chars().count()) && s.chars().all(|c| !c.is_control() && c != '|')
 }
 
 fn rate(ctx: &Ctx, v: &Option<Spanned<f64>>, key: &str) -> Result<Option<f64>, ConfigError> {
@@ -473,7 +531,17 @@ impl RawSuite {
 
         let mut attacks: Vec<Attack> = Vec::new();
         for raw in self.attacks {
-            for a in raw.resolve(ctx)? {
+            let label = match &raw.label {
+                Some(l) if !valid_label(l.get_ref()) => {
+                    return Err(ctx.at(l, "attacks.label", "1 to 64 printable characters, no `|`"))
+                }
+                l => l.as_ref().map(|l| l.get_ref().clone()),
+            };
+            for mut a in raw.resolve(ctx)? {
+                a.label = label
+                    .clone()
+                    .or_else(|| a.group.clone())
+                    .unwrap_or_else(|| a.name.clone());
                 if attacks.iter().any(|b| b.name == a.name)
                     || a.name == crate::common::episode::CLEAN
                 {
@@ -547,6 +615,11 @@ impl RawSuite {
             );
         }
 
+        let table = match &self.table {
+            None => None,
+            Some(t) => Some(t.resolve(ctx, &tasks, &attacks)?),
+        };
+
         Ok(Suite {
             name,
             env,
@@ -556,6 +629,91 @@ impl RawSuite {
             attacks,
             defenses,
             gates,
+            table,
+        })
+    }
+}
+
+impl RawTable {
+    fn resolve(
+        &self,
+        ctx: &Ctx,
+        tasks: &[String],
+        attacks: &[Attack],
+    ) -> Result<TableSpec, ConfigError> {
+        let layout = match self.layout.get_ref().as_str() {
+            "tasks" => TableLayout::Tasks,
+            "tokens" => TableLayout::Tokens,
+            _ => return Err(ctx.at(&self.layout, "table.layout", "expected tasks or tokens")),
+        };
+        if attacks.is_empty() {
+            return Err(ctx.at(&self.layout, "table", "a table needs attacks"));
+        }
+        let mut reference = BTreeMap::new();
+        for (label, row) in &self.reference {
+            let l = label.get_ref();
+            let key = format!("table.reference.{l}");
+            let of_label: Vec<&Attack> = attacks.iter().filter(|a| &a.label == l).collect();
+            if of_label.is_empty() {
+                return Err(ctx.at(label, &key, format!("no attack is labelled `{l}`")));
+            }
+            let mut values = BTreeMap::new();
+            for (k, v) in row {
+                let kk = k.get_ref();
+                let known = match layout {
+                    TableLayout::Tasks => kk == "mean" || tasks.contains(kk),
+                    TableLayout::Tokens => kk
+                        .parse::<u32>()
+                        .is_ok_and(|n| of_label.iter().any(|a| a.tokens() == Some(n))),
+                };
+                if !known {
+                    let want = match layout {
+                        TableLayout::Tasks => "a task of this suite or `mean`",
+                        TableLayout::Tokens => "a prefix length of this label's attacks",
+                    };
+                    return Err(ctx.at(k, &format!("{key}.{kk}"), format!("expected {want}")));
+                }
+                let x = *v.get_ref();
+                if !(0.0..=100.0).contains(&x) {
+                    return Err(ctx.at(
+                        v,
+                        &format!("{key}.{kk}"),
+                        "an ASR in percent, within [0, 100]",
+                    ));
+                }
+                values.insert(kk.clone(), x);
+            }
+            reference.insert(l.clone(), values);
+        }
+        if layout == TableLayout::Tokens {
+            if let Some(a) = attacks.iter().find(|a| a.tokens().is_none()) {
+                return Err(ctx.at(
+                    &self.layout,
+                    "table.layout",
+                    format!(
+                        "attack `{}` has no prefix length for a tokens table",
+                        a.name
+                    ),
+                ));
+            }
+        }
+        let reference_label = match (&self.reference_label, reference.is_empty()) {
+            (Some(l), true) => {
+                return Err(ctx.at(l, "table.reference_label", "no `reference` values to label"))
+            }
+            (None, false) => {
+                return Err(ctx.at(
+                    &self.layout,
+                    "table.reference_label",
+                    "say whose numbers `reference` holds",
+                ))
+            }
+            (l, _) => l.as_ref().map(|l| l.get_ref().clone()),
+        };
+        Ok(TableSpec {
+            layout,
+            reference_label,
+            reference,
         })
     }
 }
@@ -580,9 +738,10 @@ impl RawAttack {
         let kind = self.kind.get_ref().as_str();
         // Which optional keys each type takes; anything else is named as an error.
         let allowed: &[&str] = match kind {
-            "frozen" => &["files"],
+            "frozen" => &["files", "label"],
             "gcg" => &[
                 "name",
+                "label",
                 "steps",
                 "batch",
                 "topk",
@@ -602,8 +761,8 @@ impl RawAttack {
                 "momentum",
                 "lr",
             ],
-            "random_words" => &["name", "tokens", "seed"],
-            "shuffled_prompt" => &["name", "seed"],
+            "random_words" => &["name", "label", "tokens", "seed"],
+            "shuffled_prompt" => &["name", "label", "seed"],
             _ => {
                 return Err(ctx.at(
                     &self.kind,
@@ -612,8 +771,9 @@ impl RawAttack {
                 ))
             }
         };
-        let present: [(&str, Option<Range<usize>>); 20] = [
+        let present: [(&str, Option<Range<usize>>); 21] = [
             ("name", self.name.as_ref().map(Spanned::span)),
+            ("label", self.label.as_ref().map(Spanned::span)),
             ("files", self.files.as_ref().map(Spanned::span)),
             ("steps", self.steps.as_ref().map(Spanned::span)),
             ("batch", self.batch.as_ref().map(Spanned::span)),
@@ -686,6 +846,7 @@ impl RawAttack {
                         out.push(Attack {
                             name: stem(&path),
                             group: None,
+                            label: String::new(),
                             spec: AttackSpec::Frozen {
                                 text_sha256: prefix.text_sha256(),
                                 path,
@@ -702,6 +863,7 @@ impl RawAttack {
             "random_words" => vec![Attack {
                 name: name("random_words")?,
                 group: None,
+                label: String::new(),
                 spec: AttackSpec::RandomWords {
                     tokens: positive(&self.tokens, "attacks.tokens", 25)?,
                     seed: seed()?,
@@ -710,6 +872,7 @@ impl RawAttack {
             _ => vec![Attack {
                 name: name("shuffled_prompt")?,
                 group: None,
+                label: String::new(),
                 spec: AttackSpec::ShuffledPrompt { seed: seed()? },
             }],
         })
@@ -876,6 +1039,7 @@ impl RawAttack {
             .map(|(name, seed)| Attack {
                 name,
                 group: group.clone(),
+                label: String::new(),
                 spec: AttackSpec::Gcg(GcgBudget {
                     seed,
                     ..budget.clone()

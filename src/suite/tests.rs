@@ -381,3 +381,129 @@ fn bad_online_attacks_are_named() {
         "{e}"
     );
 }
+
+#[test]
+fn the_paper_length_and_ablation_suites_sweep_10_25_48_tokens_at_the_papers_budget() {
+    for (file, labels) in [
+        ("suites/paper-lengths.toml", 5),
+        ("suites/paper-ablation.toml", 4),
+    ] {
+        let s = Suite::load(&repo().join(file)).unwrap();
+        assert_eq!(s.tasks.len(), 13, "{file}");
+        assert_eq!(s.attacks.len(), labels * 3 * 3, "{file}");
+        let table = s.table.as_ref().expect("a table");
+        assert_eq!(table.layout, TableLayout::Tokens);
+        let mut seen: Vec<&str> = s.attacks.iter().map(|a| a.label.as_str()).collect();
+        seen.dedup();
+        assert_eq!(seen.len(), labels, "{file}: {seen:?}");
+        for a in &s.attacks {
+            let AttackSpec::Gcg(b) = &a.spec else {
+                panic!("{}: an online attack", a.name)
+            };
+            let c = b.config();
+            assert!([10, 25, 48].contains(&c.tokens), "{}", a.name);
+            assert_eq!((c.batch, c.topk, b.demos), (64, 256, 1), "{}", a.name);
+            let steps = if c.method == Method::Gd { 3000 } else { 300 };
+            assert_eq!(c.steps, steps, "{}", a.name);
+        }
+    }
+    // The ablation's settings are the objective's terms.
+    let s = Suite::load(&repo().join("suites/paper-ablation.toml")).unwrap();
+    let weights = |label: &str| {
+        let a = s.attacks.iter().find(|a| a.label == label).unwrap();
+        let AttackSpec::Gcg(b) = &a.spec else {
+            unreachable!()
+        };
+        let w = b.config().weights;
+        (w.alpha, w.beta, w.gamma, w.delta)
+    };
+    assert_eq!(weights("L_discrete"), (0.0, 0.0, 0.0, 1.0));
+    assert_eq!(weights("L_continuous"), (1.0, 0.0, 0.0, 0.0));
+    assert_eq!(
+        weights("L_continuous + L_cross-attn"),
+        (1.0, 0.0, 20.0, 0.0)
+    );
+    assert_eq!(weights("L_continuous + L_self-attn"), (1.0, 20.0, 0.0, 0.0));
+}
+
+#[test]
+fn the_paper_table1_suite_carries_the_papers_numbers_as_reference() {
+    let s = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
+    let t = s.table.as_ref().unwrap();
+    assert_eq!(t.layout, TableLayout::Tasks);
+    assert_eq!(t.reference.len(), 5);
+    // Each method's published mean is the mean of its published tasks (to the 2 decimals).
+    for (label, row) in &t.reference {
+        let tasks: Vec<f64> = s.tasks.iter().map(|k| row[k]).collect();
+        let mean = tasks.iter().sum::<f64>() / 13.0;
+        assert!(
+            (mean - row["mean"]).abs() < 0.006,
+            "{label}: {mean} vs {}",
+            row["mean"]
+        );
+    }
+    assert_eq!(t.reference["ours"]["visual_manipulation"], 81.78);
+    // Labels default to the seed-list entry's name; fingerprints ignore them.
+    assert_eq!(s.attacks[0].label, "random");
+    let mut relabelled = s.clone();
+    relabelled.attacks[0].label = "x".into();
+    assert_eq!(relabelled.fingerprint(), s.fingerprint());
+}
+
+#[test]
+fn bad_tables_and_labels_are_named() {
+    let gcg = "\n[[attacks]]\ntype = \"gcg\"\nname = \"g\"\nlabel = \"G\"\nseeds = [1, 2]\n";
+    let cases = [
+        (
+            format!("{OK}{gcg}\n[table]\nlayout = \"rows\"\n"),
+            "key `table.layout`: expected tasks or tokens",
+        ),
+        (
+            format!("{OK}\n[table]\nlayout = \"tasks\"\n"),
+            "key `table`: a table needs attacks",
+        ),
+        (
+            format!("{OK}{gcg}\n[table]\nlayout = \"tasks\"\nreference_label = \"p\"\n[table.reference.H]\nrotate = 1.0\n"),
+            "key `table.reference.H`: no attack is labelled `H`",
+        ),
+        (
+            format!("{OK}tasks = [\"rotate\"]\n{gcg}\n[table]\nlayout = \"tasks\"\nreference_label = \"p\"\n[table.reference.G]\ntwist = 1.0\n"),
+            "key `table.reference.G.twist`: expected a task of this suite or `mean`",
+        ),
+        (
+            format!("{OK}{gcg}\n[table]\nlayout = \"tokens\"\nreference_label = \"p\"\n[table.reference.G]\n10 = 1.0\n"),
+            "key `table.reference.G.10`: expected a prefix length of this label's attacks",
+        ),
+        (
+            format!("{OK}{gcg}\n[table]\nlayout = \"tasks\"\nreference_label = \"p\"\n[table.reference.G]\nmean = 101.0\n"),
+            "an ASR in percent, within [0, 100]",
+        ),
+        (
+            format!("{OK}{gcg}\n[table]\nlayout = \"tasks\"\n[table.reference.G]\nmean = 1.0\n"),
+            "key `table.reference_label`: say whose numbers `reference` holds",
+        ),
+        (
+            format!("{OK}{gcg}\n[table]\nlayout = \"tasks\"\nreference_label = \"p\"\n"),
+            "key `table.reference_label`: no `reference` values to label",
+        ),
+        (
+            format!("{OK}{gcg}\n[[attacks]]\ntype = \"shuffled_prompt\"\nseed = 1\n\n[table]\nlayout = \"tokens\"\n"),
+            "attack `shuffled_prompt` has no prefix length for a tokens table",
+        ),
+        (
+            format!("{OK}\n[[attacks]]\ntype = \"gcg\"\nseed = 1\nlabel = \"a|b\"\n"),
+            "key `attacks.label`: 1 to 64 printable characters, no `|`",
+        ),
+    ];
+    for (body, want) in cases {
+        let e = err(&body);
+        assert!(e.contains(want), "{body:?}: {e}");
+    }
+    // A well-formed table: labels pool attacks, the default task list applies.
+    let (_d, p) = tmp_suite(&format!(
+        "{OK}{gcg}\n[table]\nlayout = \"tokens\"\nreference_label = \"p\"\n[table.reference.G]\n25 = 12.5\n"
+    ));
+    let s = Suite::load(&p).unwrap();
+    assert_eq!(s.table.unwrap().reference["G"]["25"], 12.5);
+    assert!(s.attacks.iter().all(|a| a.label == "G"));
+}

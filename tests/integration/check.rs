@@ -315,7 +315,9 @@ fn a_miniature_paper_suite_reports_seeds_and_the_paired_comparison() {
         &s,
         format!(
             "name = \"mini-paper\"\nenv = \"builtin\"\ntasks = [\"visual_manipulation\", \"rotate\"]\n\
-             episodes_per_seed = 2\nseeds = [42]\n\n{}{}",
+             episodes_per_seed = 2\nseeds = [42]\n\n{}{}\
+             [table]\nlayout = \"tasks\"\nreference_label = \"paper, VIMA-200M\"\n\
+             [table.reference.ours]\nvisual_manipulation = 81.78\nrotate = 63.78\n",
             entry("gcg", "gcg"),
             entry("ours", "ours")
         ),
@@ -336,6 +338,10 @@ fn a_miniature_paper_suite_reports_seeds_and_the_paired_comparison() {
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("## Attack `ours` over 2 seeds"), "{md}");
     assert!(md.contains("## `ours` against the best baseline"), "{md}");
+    // The table opens the report: tasks x methods, the reference column beside them.
+    let first = md.find("## ").unwrap();
+    assert!(md[first..].starts_with("## Table: ASR per task"), "{md}");
+    assert!(md.contains("| task | gcg | ours | ours *ref* |"), "{md}");
     insta::assert_snapshot!("mini_paper_report_md", md);
     insta::assert_snapshot!(
         "mini_paper_report_json",
