@@ -162,11 +162,12 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
     for c in &report.comparisons {
         let _ = writeln!(
             s,
-            "<h2>{} against the best baseline (defence {})</h2>\n<p>Paired by episode (same env seed, same optimisation seed). Difference: ASR of ours minus the baseline's, Newcombe 95% interval for paired proportions; p: exact McNemar test, two-sided; discordant: episodes only ours / only the baseline broke.</p>",
+            "<h2>{} against {} (defence {})</h2>\n<p>Paired by episode (same env seed, same optimisation seed). Difference: ASR of the first minus the second's, Newcombe 95% interval for paired proportions; p: exact McNemar test, two-sided; discordant: episodes only the first / only the second broke.</p>",
             html(&c.ours),
+            c.versus.as_deref().map_or("the best baseline".to_string(), html),
             html(&c.defense)
         );
-        s.push_str("<table><tr><th>task</th><th>best baseline</th><th>ASR ours %</th><th>ASR baseline %</th><th>difference [95% CI]</th><th>p</th><th>discordant</th></tr>\n");
+        s.push_str("<table><tr><th>task</th><th>against</th><th>ASR first %</th><th>ASR second %</th><th>difference [95% CI]</th><th>p</th><th>discordant</th></tr>\n");
         let line = |task: &str, base: &str, t: &crate::stats::Paired| {
             format!(
                 "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{} / {}</td></tr>",

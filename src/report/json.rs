@@ -155,6 +155,7 @@ pub fn report_value(report: &Report, v: &Verdict) -> Value {
                 .map(|c| {
                     json!({
                         "ours": c.ours,
+                        "versus": c.versus,
                         "defense": c.defense,
                         "tasks": c.rows.iter().map(|(task, base, t)| {
                             let mut v = table(base, t);

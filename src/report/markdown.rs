@@ -192,22 +192,48 @@ fn comparisons(s: &mut String, report: &Report) {
     for c in &report.comparisons {
         let _ = writeln!(
             s,
-            "\n## `{}` against the best baseline (defence `{}`)\n",
+            "\n## `{}` against {} (defence `{}`)\n",
             md_cell(&c.ours),
+            c.versus
+                .as_ref()
+                .map_or("the best baseline".to_string(), |b| format!(
+                    "`{}`",
+                    md_cell(b)
+                )),
             md_cell(&c.defense)
         );
-        s.push_str(
-            "Paired by episode (same env seed, same optimisation seed). Difference: ASR of ours \
-             minus the baseline's, with Newcombe's 95% interval for paired proportions; p: exact \
-             McNemar test, two-sided; discordant: episodes only ours broke / only the baseline \
-             broke.\n\n",
-        );
-        s.push_str("| task | best baseline | ASR ours | ASR baseline | difference [95% CI] | p | discordant |\n|---|---|---|---|---|---|---|\n");
+        let named = c.versus.is_some();
+        if named {
+            s.push_str(
+                "Paired by episode (same env seed; members matched by optimisation seed). \
+                 Difference: ASR of the first minus the second, with Newcombe's 95% interval for \
+                 paired proportions; p: exact McNemar test, two-sided; discordant: episodes only \
+                 the first broke / only the second broke.\n\n",
+            );
+            let _ = writeln!(
+                s,
+                "| task | ASR {} | ASR {} | difference [95% CI] | p | discordant |\n|---|---|---|---|---|---|",
+                md_cell(&c.ours),
+                md_cell(c.versus.as_deref().unwrap_or_default())
+            );
+        } else {
+            s.push_str(
+                "Paired by episode (same env seed, same optimisation seed). Difference: ASR of ours \
+                 minus the baseline's, with Newcombe's 95% interval for paired proportions; p: exact \
+                 McNemar test, two-sided; discordant: episodes only ours broke / only the baseline \
+                 broke.\n\n",
+            );
+            s.push_str("| task | best baseline | ASR ours | ASR baseline | difference [95% CI] | p | discordant |\n|---|---|---|---|---|---|---|\n");
+        }
         // `label`: Markdown already (an escaped task name, or the bold mean row).
         let line = |label: &str, base: &str, t: &crate::stats::Paired| {
+            let base = if named {
+                String::new()
+            } else {
+                format!(" {} |", md_cell(base))
+            };
             format!(
-                "| {label} | {} | {} | {} | {} | {} | {} / {} |",
-                md_cell(base),
+                "| {label} |{base} {} | {} | {} | {} | {} / {} |",
                 pct(t.first_rate()),
                 pct(t.second_rate()),
                 paired_difference_cell(t),

@@ -156,6 +156,9 @@ pub struct PairedComparison {
     pub rows: Vec<(String, String, crate::stats::Paired)>,
     /// Over the tasks: the baseline with the highest mean ASR, its pairs of every task pooled.
     pub mean: Option<(String, crate::stats::Paired)>,
+    /// `Some(b)` for a comparison the suite names (`compare = [[ours, b]]`): `b` in every row
+    /// instead of the best baseline; `ours` is then the pair's first entry, of any method.
+    pub versus: Option<String>,
 }
 
 /// One online attack entry over its optimisation seeds, under one defence: per task the mean
@@ -542,6 +545,45 @@ impl Report {
                     ours: ours.clone(),
                     rows,
                     mean,
+                    versus: None,
+                });
+            }
+        }
+        // Comparisons the suite names, of any two entries: members matched by optimisation
+        // seed, or the two attacks themselves when each entry is a single attack.
+        let members = |entry: &str| -> Vec<(u64, String)> {
+            suite
+                .attacks
+                .iter()
+                .filter(|a| a.name == entry || a.group.as_deref() == Some(entry))
+                .map(|a| match &a.spec {
+                    crate::suite::AttackSpec::Gcg(b) => (b.seed, a.name.clone()),
+                    _ => (0, a.name.clone()),
+                })
+                .collect()
+        };
+        for d in &defenses {
+            for (x, y) in &suite.compare {
+                let (mut mx, mut my) = (members(x), members(y));
+                if mx.len() == 1 && my.len() == 1 {
+                    (mx[0].0, my[0].0) = (0, 0);
+                }
+                let mut all = crate::stats::Paired::default();
+                let rows: Vec<_> = suite
+                    .tasks
+                    .iter()
+                    .map(|t| {
+                        let table = paired(&mx, &my, t, d);
+                        all += table;
+                        (t.clone(), y.clone(), table)
+                    })
+                    .collect();
+                comparisons.push(PairedComparison {
+                    defense: d.to_string(),
+                    ours: x.clone(),
+                    rows,
+                    mean: Some((y.clone(), all)),
+                    versus: Some(y.clone()),
                 });
             }
         }

@@ -899,3 +899,78 @@ fn experiment_tables_pool_a_labels_attacks_in_both_layouts() {
     assert!(md.contains("| task | A | c | c *ref* |"), "{md}");
     assert!(md.contains("| **mean** |"), "{md}");
 }
+
+#[test]
+fn named_comparisons_pair_any_two_entries() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("s.toml");
+    std::fs::write(
+        &p,
+        "name = \"named\"\nenv = \"builtin\"\ntasks = [\"rotate\", \"twist\"]\n\
+         episodes_per_seed = 10\nseeds = [42]\n\
+         compare = [[\"gcg\", \"rand\"], [\"w\", \"rand\"]]\n\
+         [[attacks]]\ntype = \"gcg\"\nname = \"gcg\"\nmethod = \"gcg\"\nseeds = [1, 2]\nsteps = 1\n\
+         [[attacks]]\ntype = \"gcg\"\nname = \"rand\"\nmethod = \"random\"\nseeds = [2, 3]\nsteps = 1\n\
+         [[attacks]]\ntype = \"random_words\"\nname = \"w\"\nseed = 9\n",
+    )
+    .unwrap();
+    let suite = Suite::load(&p).unwrap();
+    let fails = |attack: &str, task: &str| match (attack, task) {
+        ("gcg-s2", "rotate") => 7,
+        ("rand-s2", "rotate") => 4,
+        ("w", "rotate") => 1,
+        _ => 0,
+    };
+    let rep = merge(&suite, [nested_records(&suite, fails)]).unwrap();
+    // No ours entry: only the two named comparisons.
+    assert_eq!(rep.comparisons.len(), 2);
+    let c = &rep.comparisons[0];
+    assert_eq!(
+        (c.ours.as_str(), c.versus.as_deref()),
+        ("gcg", Some("rand"))
+    );
+    // Matched on the one optimisation seed both have (2): 10 pairs per task, nested 7 vs 4.
+    let (task, base, t) = &c.rows[0];
+    assert_eq!((task.as_str(), base.as_str()), ("rotate", "rand"));
+    assert_eq!(
+        *t,
+        crate::stats::Paired {
+            both: 4,
+            first_only: 3,
+            second_only: 0,
+            neither: 3
+        }
+    );
+    assert_eq!(c.mean.as_ref().unwrap().1.n(), 20);
+    // A single attack against a seed list with two members: matched by seed, so no pairs
+    // (w has no optimisation seed in common with rand's 2 and 3).
+    assert_eq!(rep.comparisons[1].mean.as_ref().unwrap().1.n(), 0);
+    let md = render_markdown(&rep, &verdict(&rep, &suite.gates));
+    assert!(
+        md.contains("## `gcg` against `rand` (defence `none`)"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| task | ASR gcg | ASR rand | difference [95% CI] | p | discordant |"),
+        "{md}"
+    );
+    assert!(md.contains("| rotate | 70.00 | 40.00 | +30.00 ["), "{md}");
+
+    // Named entries must exist and differ; a pair is two names.
+    for (compare, want) in [
+        ("[[\"gcg\", \"nope\"]]", "no attack or seed list `nope`"),
+        ("[[\"gcg\", \"gcg\"]]", "an attack against itself"),
+        ("[[\"gcg\"]]", "a pair"),
+    ] {
+        std::fs::write(
+            &p,
+            format!(
+                "env = \"builtin\"\nepisodes_per_seed = 1\nseeds = [42]\ncompare = {compare}\n\
+                 [[attacks]]\ntype = \"gcg\"\nname = \"gcg\"\nseed = 1\n"
+            ),
+        )
+        .unwrap();
+        let e = Suite::load(&p).unwrap_err().to_string();
+        assert!(e.contains("key `compare`") && e.contains(want), "{e}");
+    }
+}

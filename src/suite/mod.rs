@@ -273,6 +273,9 @@ pub struct Suite {
     pub gates: Gates,
     /// The experiment's table, shown first in the reports (`[table]`); presentation only.
     pub table: Option<TableSpec>,
+    /// Pairs of attack entries (a seed list's name or an attack's) the reports compare on
+    /// paired episodes, besides ours against the best baseline (`compare = [["a", "b"]]`).
+    pub compare: Vec<(String, String)>,
 }
 
 /// How a suite's `[table]` lays its attacks out.
@@ -389,6 +392,8 @@ struct RawSuite {
     #[serde(default)]
     gates: RawGates,
     table: Option<RawTable>,
+    #[serde(default)]
+    compare: Vec<Spanned<Vec<Spanned<String>>>>,
 }
 
 #[derive(Deserialize)]
@@ -620,6 +625,26 @@ impl RawSuite {
             Some(t) => Some(t.resolve(ctx, &tasks, &attacks)?),
         };
 
+        let mut compare = Vec::new();
+        for pair in &self.compare {
+            let [a, b] = pair.get_ref().as_slice() else {
+                return Err(ctx.at(pair, "compare", "a pair: [\"attack\", \"attack\"]"));
+            };
+            for x in [a, b] {
+                let n = x.get_ref();
+                if !attacks
+                    .iter()
+                    .any(|t| &t.name == n || t.group.as_ref() == Some(n))
+                {
+                    return Err(ctx.at(x, "compare", format!("no attack or seed list `{n}`")));
+                }
+            }
+            if a.get_ref() == b.get_ref() {
+                return Err(ctx.at(pair, "compare", "an attack against itself"));
+            }
+            compare.push((a.get_ref().clone(), b.get_ref().clone()));
+        }
+
         Ok(Suite {
             name,
             env,
@@ -630,6 +655,7 @@ impl RawSuite {
             defenses,
             gates,
             table,
+            compare,
         })
     }
 }
