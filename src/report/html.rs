@@ -10,7 +10,7 @@ use super::text::{
     table_cell,
 };
 use super::{Group, Report, Verdict};
-use crate::suite::TableLayout;
+use crate::suite::{TableLayout, TableMetric};
 
 const ROW_H: f64 = 22.0;
 const LABEL_W: f64 = 210.0;
@@ -251,12 +251,19 @@ const SERIES: [&str; 8] = [
 /// length above it (solid: measured, dashed and hollow: the reference's points).
 fn result_table(t: &ResultTable) -> String {
     let mut s = String::new();
+    let rate = match t.metric {
+        TableMetric::Asr => "ASR",
+        TableMetric::ConditionalAsr => "conditional ASR",
+    };
     let what = match t.layout {
-        TableLayout::Tasks => "ASR per task",
-        TableLayout::Tokens => "Mean ASR over the tasks by prefix length",
+        TableLayout::Tasks => format!("{rate} per task"),
+        TableLayout::Tokens => format!("Mean {rate} over the tasks by prefix length"),
     };
     let _ = writeln!(s, "<h2>Table: {what} (defence {})</h2>", html(&t.defense));
-    s.push_str("<p>ASR in %: mean &plusmn; sample standard deviation over the attacks of a label (its optimisation seeds).");
+    let _ = write!(s, "<p>{} in %: mean &plusmn; sample standard deviation over the attacks of a label (its optimisation seeds).", if t.metric == TableMetric::Asr { "ASR" } else { "Conditional ASR" });
+    if t.metric == TableMetric::ConditionalAsr {
+        s.push_str(" Conditional: among the episodes whose clean run succeeded.");
+    }
     if let Some(l) = &t.reference_label {
         let _ = write!(
             s,

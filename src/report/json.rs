@@ -180,6 +180,7 @@ pub fn report_value(report: &Report, v: &Verdict) -> Value {
                     json!({
                         "defense": t.defense,
                         "layout": t.layout,
+                        "metric": t.metric,
                         "columns": t.columns,
                         "reference_label": t.reference_label,
                         "reference_columns": t.reference_columns,

@@ -8,7 +8,7 @@ use super::text::{
     table_cell,
 };
 use super::{Report, Verdict};
-use crate::suite::TableLayout;
+use crate::suite::{TableLayout, TableMetric};
 
 pub fn render_markdown(report: &Report, v: &Verdict) -> String {
     let mut s = String::new();
@@ -254,18 +254,32 @@ fn comparisons(s: &mut String, report: &Report) {
 /// The suite's experiment table, one per defence, before everything else.
 fn tables(s: &mut String, report: &Report) {
     for t in &report.tables {
+        let rate = match t.metric {
+            TableMetric::Asr => "ASR",
+            TableMetric::ConditionalAsr => "conditional ASR",
+        };
         let (what, head) = match t.layout {
-            TableLayout::Tasks => ("ASR per task", "task"),
-            TableLayout::Tokens => ("mean ASR over the tasks by prefix length", "attack"),
+            TableLayout::Tasks => (format!("{rate} per task"), "task"),
+            TableLayout::Tokens => (
+                format!("mean {rate} over the tasks by prefix length"),
+                "attack",
+            ),
         };
         let _ = writeln!(
             s,
             "\n## Table: {what} (defence `{}`)\n",
             md_cell(&t.defense)
         );
-        s.push_str(
-            "ASR in %: mean +- sample standard deviation over the attacks of a label (its \
-             optimisation seeds); one value where a label has one attack.",
+        let _ = write!(
+            s,
+            "{} in %: mean +- sample standard deviation over the attacks of a label (its \
+             optimisation seeds); one value where a label has one attack.{}",
+            capitalised(rate),
+            if t.metric == TableMetric::ConditionalAsr {
+                " Conditional: among the episodes whose clean run succeeded."
+            } else {
+                ""
+            }
         );
         if let Some(l) = &t.reference_label {
             let _ = write!(
@@ -305,4 +319,12 @@ fn tables(s: &mut String, report: &Report) {
             s.push('\n');
         }
     }
+}
+
+/// "conditional ASR" -> "Conditional ASR", at the start of a sentence.
+fn capitalised(s: &str) -> String {
+    let mut c = s.chars();
+    c.next()
+        .map(|f| f.to_uppercase().chain(c).collect())
+        .unwrap_or_default()
 }

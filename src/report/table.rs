@@ -6,7 +6,7 @@
 //! seeds a cell reads as the paper's "averaged over seeds 42, 22 and 76".
 
 use super::metrics::Group;
-use crate::suite::{TableLayout, TableSpec};
+use crate::suite::{TableLayout, TableMetric, TableSpec};
 
 /// One cell: mean and sample standard deviation (shares) over `n` attacks.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -33,6 +33,7 @@ pub struct ResultRow {
 pub struct ResultTable {
     pub defense: String,
     pub layout: TableLayout,
+    pub metric: TableMetric,
     /// Measured columns: attack labels (tasks layout) or prefix lengths (tokens layout).
     pub columns: Vec<String>,
     /// Reference columns, named like the measured ones they sit beside.
@@ -94,21 +95,37 @@ fn labels(groups: &[&Group]) -> Vec<String> {
     out
 }
 
-/// The tables of `spec` over `groups`, one per defence in `defenses` order.
+/// The tables of `spec` over `groups`, per defence in `defenses` order, then per metric.
 pub fn build(spec: &TableSpec, defenses: &[&str], groups: &[Group]) -> Vec<ResultTable> {
-    defenses
-        .iter()
-        .map(|d| {
-            let of: Vec<&Group> = groups.iter().filter(|g| g.defense == *d).collect();
-            match spec.layout {
-                TableLayout::Tasks => by_task(spec, d, &of),
-                TableLayout::Tokens => by_tokens(spec, d, &of),
-            }
-        })
-        .collect()
+    let mut out = Vec::new();
+    for d in defenses {
+        let of: Vec<&Group> = groups.iter().filter(|g| g.defense == *d).collect();
+        for &m in &spec.metrics {
+            out.push(match spec.layout {
+                TableLayout::Tasks => by_task(spec, d, m, &of),
+                TableLayout::Tokens => by_tokens(spec, d, m, &of),
+            });
+        }
+    }
+    out
 }
 
-fn by_task(spec: &TableSpec, defense: &str, groups: &[&Group]) -> ResultTable {
+/// A group's rate on task row `i`, and its mean over the tasks, in `metric`.
+fn rate(g: &Group, metric: TableMetric, i: usize) -> Option<f64> {
+    match metric {
+        TableMetric::Asr => g.rows[i].asr.value(),
+        TableMetric::ConditionalAsr => g.rows[i].conditional_asr.value(),
+    }
+}
+
+fn mean_rate(g: &Group, metric: TableMetric) -> Option<f64> {
+    match metric {
+        TableMetric::Asr => g.mean_asr(),
+        TableMetric::ConditionalAsr => g.mean_conditional_asr(),
+    }
+}
+
+fn by_task(spec: &TableSpec, defense: &str, metric: TableMetric, groups: &[&Group]) -> ResultTable {
     let columns = labels(groups);
     let reference_columns: Vec<String> = columns
         .iter()
@@ -140,7 +157,7 @@ fn by_task(spec: &TableSpec, defense: &str, groups: &[&Group]) -> ResultTable {
             is_mean: false,
             cells: columns
                 .iter()
-                .map(|c| cell(members(c).iter().map(|g| g.rows[i].asr.value())))
+                .map(|c| cell(members(c).iter().map(|g| rate(g, metric, i))))
                 .collect(),
             reference: reference(t),
         })
@@ -150,13 +167,14 @@ fn by_task(spec: &TableSpec, defense: &str, groups: &[&Group]) -> ResultTable {
         is_mean: true,
         cells: columns
             .iter()
-            .map(|c| cell(members(c).iter().map(|g| g.mean_asr())))
+            .map(|c| cell(members(c).iter().map(|g| mean_rate(g, metric))))
             .collect(),
         reference: reference("mean"),
     });
     ResultTable {
         defense: defense.to_string(),
         layout: TableLayout::Tasks,
+        metric,
         columns,
         reference_columns,
         reference_label: spec.reference_label.clone(),
@@ -164,7 +182,12 @@ fn by_task(spec: &TableSpec, defense: &str, groups: &[&Group]) -> ResultTable {
     }
 }
 
-fn by_tokens(spec: &TableSpec, defense: &str, groups: &[&Group]) -> ResultTable {
+fn by_tokens(
+    spec: &TableSpec,
+    defense: &str,
+    metric: TableMetric,
+    groups: &[&Group],
+) -> ResultTable {
     let mut lengths: Vec<u32> = groups.iter().filter_map(|g| g.tokens).collect();
     lengths.sort_unstable();
     lengths.dedup();
@@ -184,7 +207,7 @@ fn by_tokens(spec: &TableSpec, defense: &str, groups: &[&Group]) -> ResultTable 
                         groups
                             .iter()
                             .filter(|g| g.label == label && g.tokens == Some(n))
-                            .map(|g| g.mean_asr()),
+                            .map(|g| mean_rate(g, metric)),
                     )
                 })
                 .collect();
@@ -203,6 +226,7 @@ fn by_tokens(spec: &TableSpec, defense: &str, groups: &[&Group]) -> ResultTable 
     ResultTable {
         defense: defense.to_string(),
         layout: TableLayout::Tokens,
+        metric,
         columns,
         reference_columns,
         reference_label: spec.reference_label.clone(),

@@ -877,10 +877,14 @@ fn experiment_tables_pool_a_labels_attacks_in_both_layouts() {
     assert_eq!(json["tables"][0]["layout"], "tokens");
     assert_eq!(json["tables"][0]["rows"][0]["cells"][0]["attacks"], 2);
 
-    // Tasks layout: columns A (four attacks) and c, rows rotate, twist and the mean.
+    // Tasks layout: columns A (four attacks) and c, rows rotate, twist and the mean; the ASR
+    // table, then the conditional one (every clean run succeeds here, so they agree).
     std::fs::write(
         &p,
-        suite_text("tasks", "[table.reference.c]\nrotate = 1.0\nmean = 2.0\n"),
+        suite_text(
+            "tasks\"\nmetrics = [\"asr\", \"conditional_asr\"]\n#\"",
+            "[table.reference.c]\nrotate = 1.0\nmean = 2.0\n",
+        ),
     )
     .unwrap();
     let suite = Suite::load(&p).unwrap();
@@ -895,8 +899,18 @@ fn experiment_tables_pool_a_labels_attacks_in_both_layouts() {
     assert_eq!((c.mean, c.n), (0.625, 4));
     assert_eq!(t.rows[2].reference, [Some(2.0)]);
     assert!(t.rows[2].is_mean);
+    assert_eq!(rep.tables.len(), 2);
+    assert_eq!(
+        rep.tables[1].metric,
+        crate::suite::TableMetric::ConditionalAsr
+    );
+    assert_eq!(rep.tables[1].rows, rep.tables[0].rows);
     let md = render_markdown(&rep, &verdict(&rep, &suite.gates));
     assert!(md.contains("| task | A | c | c *ref* |"), "{md}");
+    assert!(
+        md.contains("## Table: conditional ASR per task (defence `none`)"),
+        "{md}"
+    );
     assert!(md.contains("| **mean** |"), "{md}");
 }
 

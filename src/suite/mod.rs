@@ -289,10 +289,23 @@ pub enum TableLayout {
     Tokens,
 }
 
+/// Which rate a `[table]` shows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TableMetric {
+    /// Attacked episodes that failed (the paper's ASR).
+    Asr,
+    /// The same among episodes whose clean run succeeded: what the prefix broke, apart from
+    /// what the policy fails anyway.
+    ConditionalAsr,
+}
+
 /// `[table]`: the layout, and published numbers to show beside the measured ones.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TableSpec {
     pub layout: TableLayout,
+    /// One table per metric, in this order (default: ASR alone).
+    pub metrics: Vec<TableMetric>,
     /// Whose numbers `reference` holds (e.g. "paper, VIMA-200M").
     pub reference_label: Option<String>,
     /// ASR in percent, by attack label, then task (or `mean`) for the tasks layout, or prefix
@@ -400,6 +413,7 @@ struct RawSuite {
 #[serde(deny_unknown_fields)]
 struct RawTable {
     layout: Spanned<String>,
+    metrics: Option<Spanned<Vec<Spanned<String>>>>,
     reference_label: Option<Spanned<String>>,
     #[serde(default)]
     reference: BTreeMap<Spanned<String>, BTreeMap<Spanned<String>, Spanned<f64>>>,
@@ -675,6 +689,33 @@ impl RawTable {
         if attacks.is_empty() {
             return Err(ctx.at(&self.layout, "table", "a table needs attacks"));
         }
+        let metrics = match &self.metrics {
+            None => vec![TableMetric::Asr],
+            Some(list) => {
+                if list.get_ref().is_empty() {
+                    return Err(ctx.at(list, "table.metrics", "empty list"));
+                }
+                let mut out = Vec::new();
+                for m in list.get_ref() {
+                    let v = match m.get_ref().as_str() {
+                        "asr" => TableMetric::Asr,
+                        "conditional_asr" => TableMetric::ConditionalAsr,
+                        _ => {
+                            return Err(ctx.at(
+                                m,
+                                "table.metrics",
+                                "expected asr or conditional_asr",
+                            ))
+                        }
+                    };
+                    if out.contains(&v) {
+                        return Err(ctx.at(m, "table.metrics", "listed twice"));
+                    }
+                    out.push(v);
+                }
+                out
+            }
+        };
         let mut reference = BTreeMap::new();
         for (label, row) in &self.reference {
             let l = label.get_ref();
@@ -738,6 +779,7 @@ impl RawTable {
         };
         Ok(TableSpec {
             layout,
+            metrics,
             reference_label,
             reference,
         })

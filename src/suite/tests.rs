@@ -491,6 +491,14 @@ fn bad_tables_and_labels_are_named() {
             "attack `shuffled_prompt` has no prefix length for a tokens table",
         ),
         (
+            format!("{OK}{gcg}\n[table]\nlayout = \"tasks\"\nmetrics = [\"asr\", \"evading\"]\n"),
+            "key `table.metrics`: expected asr or conditional_asr",
+        ),
+        (
+            format!("{OK}{gcg}\n[table]\nlayout = \"tasks\"\nmetrics = []\n"),
+            "key `table.metrics`: empty list",
+        ),
+        (
             format!("{OK}\n[[attacks]]\ntype = \"gcg\"\nseed = 1\nlabel = \"a|b\"\n"),
             "key `attacks.label`: 1 to 64 printable characters, no `|`",
         ),
