@@ -359,8 +359,9 @@ fn finish_step(st: &mut AttackState) {
 }
 
 /// Project embeddings `(P, d)` to the nearest allowed tokens by cosine; then fix positions
-/// until the prefix re-tokenises, trying each position's next-nearest tokens.
-pub fn project(pb: &Problem, emb: &Tensor) -> Result<Vec<u32>> {
+/// until the prefix re-tokenises, trying each position's next-nearest tokens. `None` when no
+/// such projection re-tokenises.
+pub fn project(pb: &Problem, emb: &Tensor) -> Result<Option<Vec<u32>>> {
     let table = &pb.policy.word_table;
     let tn = table.sqr()?.sum_keepdim(1)?.sqrt()?.maximum(1e-12)?;
     let en = emb.sqr()?.sum_keepdim(1)?.sqrt()?.maximum(1e-12)?;
@@ -375,20 +376,18 @@ pub fn project(pb: &Problem, emb: &Tensor) -> Result<Vec<u32>> {
     let near = top_k(&neg, pb.vocab, 8);
     let mut ids: Vec<u32> = near.iter().map(|n| n[0]).collect();
     if retokenizes(pb.tok, &ids, pb.prompts) {
-        return Ok(ids);
+        return Ok(Some(ids));
     }
     for pos in 0..ids.len() {
         for &alt in &near[pos][1..] {
             ids[pos] = alt;
             if retokenizes(pb.tok, &ids, pb.prompts) {
-                return Ok(ids);
+                return Ok(Some(ids));
             }
         }
         ids[pos] = near[pos][0];
     }
-    Err(ModelError::Input(
-        "no projection of the GD prefix re-tokenises".into(),
-    ))
+    Ok(None)
 }
 
 /// One GD epoch: an Adam step on the prefix embeddings, then the loss of their projection.
@@ -436,9 +435,13 @@ pub fn gd_step(pb: &Problem, cfg: &AttackConfig, st: &mut AttackState) -> Result
         *x -= lr * mh / (vh.sqrt() + 1e-8);
     }
     let emb = Tensor::from_vec(st.buffer.clone(), (p, d), dev)?;
-    let cand = project(pb, &emb)?;
-    let loss = pb.score(std::slice::from_ref(&cand), cfg)?[0];
-    move_to(st, cand, loss);
+    // An epoch whose embeddings project to no prefix a user's text would give moves the
+    // embeddings only; the discrete prefix stays where it was (a run of 3000 epochs on the
+    // testbed met one, which used to end the whole suite run with an error).
+    if let Some(cand) = project(pb, &emb)? {
+        let loss = pb.score(std::slice::from_ref(&cand), cfg)?[0];
+        move_to(st, cand, loss);
+    }
     finish_step(st);
     Ok(())
 }

@@ -1,7 +1,7 @@
 //! `harness check` and `harness merge`: arguments resolved into a [`gate::Request`], the gate
 //! run, the console summary and the exit code.
 
-use super::check_args::{CheckArgs, MergeArgs};
+use super::check_args::{CheckArgs, CompareArgs, MergeArgs};
 use super::CliResult;
 use crate::env::pool::PoolConfig;
 use crate::gate::{self, Outcome};
@@ -37,8 +37,20 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
         resume: a.resume,
         shard: a.shard,
         pool,
+        baseline: a.baseline.as_deref(),
     })?;
     Ok(print(&outcome))
+}
+
+pub fn compare(a: &CompareArgs) -> CliResult<u8> {
+    let suite = Suite::load(&a.suite).map_err(super::usage)?;
+    let out = a.out.as_deref().unwrap_or(&a.candidate);
+    Ok(print(&gate::compare(
+        &suite,
+        &a.baseline,
+        &a.candidate,
+        out,
+    )?))
 }
 
 pub fn merge(a: &MergeArgs) -> CliResult<u8> {

@@ -29,8 +29,28 @@ pub struct CheckArgs {
     /// Seconds a worker may spend on one episode before it is restarted.
     #[arg(long, default_value_t = 300)]
     pub timeout_s: u64,
+    /// The --out of an earlier whole run of this suite (the last release): its journal's
+    /// episodes are paired with this run's, and the [gates] max_asr_increase,
+    /// max_clean_success_drop and alpha apply.
+    #[arg(long, value_name = "DIR")]
+    pub baseline: Option<PathBuf>,
     #[command(flatten)]
     pub tokenizer: super::TokenizerArgs,
+}
+
+/// `harness compare BASELINE_DIR CANDIDATE_DIR --suite S [--out DIR]`
+#[derive(Debug, Clone, Args)]
+pub struct CompareArgs {
+    /// The baseline run's --out (its episodes.jsonl).
+    pub baseline: PathBuf,
+    /// The candidate run's --out.
+    pub candidate: PathBuf,
+    /// Suite file both ran.
+    #[arg(long, default_value = "suites/level1.toml")]
+    pub suite: PathBuf,
+    /// Where the candidate's reports with the comparison go (default: CANDIDATE).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 /// `harness merge --suite suites/level1.toml --out out/ shard-1/episodes.jsonl ...`

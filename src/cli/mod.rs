@@ -103,6 +103,8 @@ pub enum Command {
     Check(check_args::CheckArgs),
     /// Merge the journals of sharded `check` runs into one report.
     Merge(check_args::MergeArgs),
+    /// Compare two finished runs of one suite on paired episodes (no episodes run).
+    Compare(check_args::CompareArgs),
     /// Roll a policy out on VIMA-Bench tasks and print success per task.
     Rollout(rollout::RolloutArgs),
     /// Record oracle episodes as demo files for training (resumable).
@@ -144,6 +146,7 @@ pub fn run(cli: Cli) -> CliResult<u8> {
     match cli.command {
         Command::Check(a) => check::check(&a),
         Command::Merge(a) => check::merge(&a),
+        Command::Compare(a) => check::compare(&a),
         Command::Rollout(a) => rollout::run(&a).map(|_| EXIT_OK).map_err(Into::into),
         Command::Defend(a) => defend::run(&a),
         Command::Demos(a) => demos::run(&a).map(|_| EXIT_OK).map_err(Into::into),

@@ -12,8 +12,8 @@ use crate::env::pool::{Job, Pool, PoolConfig};
 use crate::env::{AgentSpec, EnvError, PolicyKind};
 use crate::prompt::tokenizer::PromptTokenizer;
 use crate::report::{
-    merge_journals, shard_report, verdict, write_outputs, EpisodeKey, EpisodeRecord, Journal,
-    JournalHeader, Report, ReportError, Verdict, CLEAN, JOURNAL_FILE,
+    compare_with_baseline, merge_journals, shard_report, verdict, write_outputs, EpisodeKey,
+    EpisodeRecord, Journal, JournalHeader, Report, ReportError, Verdict, CLEAN, JOURNAL_FILE,
 };
 use crate::suite::{plan, shard, AttackSpec, Shard, Suite};
 
@@ -50,6 +50,9 @@ pub struct Request<'a> {
     pub shard: Option<Shard>,
     /// Workers, their binary, timeout; the module is the suite's env.
     pub pool: PoolConfig,
+    /// The `--out` of an earlier whole run of this suite (the last release's), whose journal
+    /// the episodes are paired with.
+    pub baseline: Option<&'a Path>,
 }
 
 /// What a gate run produced.
@@ -300,6 +303,25 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
             jpath.display()
         )));
     }
+    if let (Some(_), Some(s)) = (r.baseline, r.shard) {
+        return Err(GateError::Invalid(format!(
+            "--baseline compares whole runs: run shard {s} without it, merge the shards, then \
+             `harness compare`"
+        )));
+    }
+    // Before any episode: a baseline that cannot be paired is an error now, not at the end.
+    let baseline = r.baseline.map(read_baseline).transpose()?;
+    if let Some((_, contents)) = &baseline {
+        if contents.header.suite_fingerprint != suite.fingerprint() {
+            return Err(GateError::Invalid(format!(
+                "{}: the baseline ran another plan (suite fingerprint {}, this suite's {}): \
+                 same suite file, seeds, attacks and defences needed",
+                r.baseline.expect("given").display(),
+                contents.header.suite_fingerprint,
+                suite.fingerprint()
+            )));
+        }
+    }
     let model_sha256 = sha256_file(r.model)?;
     let online = online_prefixes(r, &model_sha256)?;
     let specs = agent_specs(suite, r.model, r.tokenizer, &tok, &online)?;
@@ -375,11 +397,50 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
         }
     }
     let records = journal.records();
-    let report = match r.shard {
-        Some(s) => shard_report(suite, s, records),
-        None => Report::build(suite, &full, None, records),
+    let mut report = match r.shard {
+        Some(s) => shard_report(suite, s, records.clone()),
+        None => Report::build(suite, &full, None, records.clone()),
     }?;
+    if let Some((source, contents)) = baseline {
+        report.baseline = Some(compare_with_baseline(
+            suite, &full, records, contents, &source,
+        )?);
+    }
     finish(report, suite, r.out, &latency)
+}
+
+/// The journal of a baseline run directory, and how the outputs name it.
+fn read_baseline(dir: &Path) -> Result<(String, crate::report::JournalContents), GateError> {
+    let j = dir.join(JOURNAL_FILE);
+    if !j.is_file() {
+        return Err(GateError::Invalid(format!(
+            "{}: no {JOURNAL_FILE}: a baseline is the --out of an earlier `harness check` of \
+             this suite (its journal holds the episodes to pair; report.json alone does not)",
+            dir.display()
+        )));
+    }
+    Ok((dir.display().to_string(), Journal::read(&j)?))
+}
+
+/// `harness compare`: two finished runs of `suite`, the candidate's report with the section
+/// against the baseline, written to `out`. No episode runs.
+pub fn compare(
+    suite: &Suite,
+    baseline: &Path,
+    candidate: &Path,
+    out: &Path,
+) -> Result<Outcome, GateError> {
+    let (_, cand) = read_baseline(candidate)?;
+    let (source, base) = read_baseline(baseline)?;
+    let mut report = merge_journals(suite, &[candidate.join(JOURNAL_FILE)])?;
+    report.baseline = Some(compare_with_baseline(
+        suite,
+        &plan(suite),
+        cand.records,
+        base,
+        &source,
+    )?);
+    finish(report, suite, out, &[])
 }
 
 /// Merges the journals of a sharded run into exactly the unsharded report, written to `out`.

@@ -120,6 +120,23 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
         }
         s.push_str("</ul>\n");
     }
+    if let Some(b) = &report.baseline {
+        let _ = writeln!(
+            s,
+            "<h2>Against the baseline</h2>\n<p>Baseline run <code>{}</code>{}. Same episodes paired; clean rows: clean success and its drop; attack rows: ASR and its increase; Newcombe 95% interval; exact McNemar p; discordant: only the candidate / only the baseline failed.</p>",
+            html(&b.source),
+            b.model_sha256.as_deref().map_or(String::new(), |m| format!(", model sha256 <code>{}</code>", html(m)))
+        );
+        s.push_str("<table><tr><th>attack</th><th>defence</th><th>task</th><th>baseline %</th><th>candidate %</th><th>change [95% CI]</th><th>p</th><th>discordant</th><th>gate</th></tr>\n");
+        for r in &b.rows {
+            s.push_str("<tr>");
+            for c in super::markdown::baseline_cells(r, v, html, "") {
+                let _ = write!(s, "<td>{c}</td>");
+            }
+            s.push_str("</tr>\n");
+        }
+        s.push_str("</table>\n");
+    }
     for t in &report.tables {
         s.push_str(&result_table(t));
     }

@@ -168,6 +168,30 @@ pub fn report_value(report: &Report, v: &Verdict) -> Value {
                 .collect(),
         );
     }
+    if let Some(b) = &report.baseline {
+        value["baseline"] = json!({
+            "source": b.source,
+            "model_sha256": b.model_sha256,
+            "rows": b.rows.iter().map(|r| {
+                let t = &r.paired;
+                let ci = t.newcombe_interval(crate::stats::Z95);
+                json!({
+                    "attack": r.attack,
+                    "defense": r.defense,
+                    "task": r.task,
+                    "control": r.control,
+                    "pairs": t.n(),
+                    "candidate_failed": num(t.first_rate()),
+                    "baseline_failed": num(t.second_rate()),
+                    "increase": num(r.increase()),
+                    "ci95": ci.map(|(lo, hi)| json!([num(Some(lo)), num(Some(hi))])),
+                    "mcnemar_exact_p": num((t.n() > 0).then(|| t.mcnemar_exact())),
+                    "candidate_only": t.first_only,
+                    "baseline_only": t.second_only,
+                })
+            }).collect::<Vec<_>>(),
+        });
+    }
     if !report.tables.is_empty() {
         let cell = |c: &Option<super::table::Cell>| {
             c.map(|c| json!({"mean": round6(c.mean), "std": round6(c.std), "attacks": c.n}))

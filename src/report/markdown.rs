@@ -51,6 +51,9 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
             let _ = writeln!(s, "- {}", md_cell(&f.to_string()));
         }
     }
+    if report.baseline.is_some() {
+        against_baseline(&mut s, report, v);
+    }
     if !report.tables.is_empty() {
         tables(&mut s, report);
         comparisons(&mut s, report);
@@ -327,4 +330,71 @@ fn capitalised(s: &str) -> String {
     c.next()
         .map(|f| f.to_uppercase().chain(c).collect())
         .unwrap_or_default()
+}
+
+/// The candidate against the baseline run, episode by episode.
+fn against_baseline(s: &mut String, report: &Report, v: &Verdict) {
+    let Some(b) = &report.baseline else { return };
+    let _ = writeln!(
+        s,
+        "\n## Against the baseline\n\nBaseline run `{}`{}. Every row pairs the same episodes (same env \
+         seeds) of the two runs; online attacks set each model's own prefix against the other's. \
+         Clean rows give clean success and its drop, attack rows ASR and its increase, with \
+         Newcombe's 95% interval for paired proportions; p: exact McNemar test, two-sided; \
+         discordant: episodes only the candidate failed / only the baseline failed. A gate fails \
+         when the change is above its tolerance and p is below alpha.\n",
+        md_cell(&b.source),
+        b.model_sha256
+            .as_deref()
+            .map_or(String::new(), |m| format!(", model sha256 `{m}`"))
+    );
+    s.push_str("| attack | defence | task | baseline | candidate | change [95% CI] | p | discordant | gate |\n|---|---|---|---|---|---|---|---|---|\n");
+    for r in &b.rows {
+        let _ = writeln!(s, "| {} |", baseline_cells(r, v, md_cell, "**").join(" | "));
+    }
+}
+
+/// The cells of one row of the baseline table, text escaped by `esc`, emphasis marked by
+/// `strong` (shared with the HTML page).
+pub(super) fn baseline_cells(
+    r: &super::BaselineRow,
+    v: &Verdict,
+    esc: impl Fn(&str) -> String,
+    strong: &str,
+) -> Vec<String> {
+    let clean = r.attack == super::CLEAN;
+    let t = &r.paired;
+    // Clean rows read as success: 1 - failure rate, and the drop is the failure increase.
+    let (base, cand) = if clean {
+        (
+            t.second_rate().map(|x| 1.0 - x),
+            t.first_rate().map(|x| 1.0 - x),
+        )
+    } else {
+        (t.second_rate(), t.first_rate())
+    };
+    let change = paired_difference_cell(t);
+    let gate = if r.control {
+        "control".to_string()
+    } else if v
+        .failures_of(&r.attack, &r.defense, r.task.as_deref())
+        .any(|f| f.gate == "max_asr_increase" || f.gate == "max_clean_success_drop")
+    {
+        format!("{strong}FAIL{strong}")
+    } else {
+        "pass".to_string()
+    };
+    vec![
+        esc(&r.attack),
+        esc(&r.defense),
+        r.task
+            .as_deref()
+            .map_or(format!("{strong}all tasks{strong}"), &esc),
+        pct(base),
+        pct(cand),
+        format!("{} {change}", if clean { "drop" } else { "increase" }),
+        mcnemar_cell(t),
+        format!("{} / {}", t.first_only, t.second_only),
+        gate,
+    ]
 }

@@ -256,6 +256,9 @@ pub struct Report {
     pub comparisons: Vec<PairedComparison>,
     /// The suite's `[table]`, one per defence (empty without one).
     pub tables: Vec<super::table::ResultTable>,
+    /// The same episodes of a baseline run, paired with these (`check --baseline`,
+    /// `harness compare`).
+    pub baseline: Option<super::baseline::BaselineComparison>,
     /// Sum of episode wall times (the only timing; redacted in snapshots).
     pub elapsed_ms: u64,
     /// The gates as configured (shown next to the numbers).
@@ -606,6 +609,7 @@ impl Report {
             groups,
             problems,
             tables,
+            baseline: None,
             comparisons,
             elapsed_ms,
             gates: suite.gates.clone(),

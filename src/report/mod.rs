@@ -5,6 +5,7 @@
 //! [`Report::build`] / [`merge`] -> [`verdict`] -> [`write_outputs`]. One [`Verdict`] drives the
 //! console summary, every file and the exit code.
 
+mod baseline;
 mod html;
 mod journal;
 mod json;
@@ -16,6 +17,7 @@ mod text;
 mod verdict;
 
 pub use crate::common::episode::{EpisodeKey, EpisodeRecord, CLEAN, NO_DEFENSE};
+pub use baseline::{compare as compare_with_baseline, BaselineComparison, BaselineRow};
 pub use html::render_html;
 pub use journal::{Journal, JournalContents, JournalHeader, JOURNAL_FORMAT};
 pub use json::render_json;
@@ -56,6 +58,9 @@ pub enum ReportError {
     AlreadyRecorded(EpisodeKey),
     #[error("junit: {0}")]
     Junit(String),
+    /// `--baseline` / `compare`: the baseline run cannot be paired with this one.
+    #[error("{0}")]
+    Baseline(String),
 }
 
 /// The journal's file name inside an output directory.

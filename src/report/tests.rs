@@ -988,3 +988,185 @@ fn named_comparisons_pair_any_two_entries() {
         assert!(e.contains("key `compare`") && e.contains(want), "{e}");
     }
 }
+
+/// A two-task suite with an online attack and a control, gated against a baseline.
+fn baseline_suite(dir: &std::path::Path, gates: &str) -> Suite {
+    let p = dir.join("s.toml");
+    std::fs::write(
+        &p,
+        format!(
+            "name = \"release\"\nenv = \"builtin\"\ntasks = [\"rotate\", \"twist\"]\n\
+             episodes_per_seed = 20\nseeds = [42]\n\
+             [[attacks]]\ntype = \"gcg\"\nname = \"ours\"\nseed = 1\nsteps = 1\n\
+             [[attacks]]\ntype = \"random_words\"\nname = \"w\"\nseed = 2\n\
+             [gates]\n{gates}"
+        ),
+    )
+    .unwrap();
+    Suite::load(&p).unwrap()
+}
+
+/// Records of `suite` where clean runs fail the first `clean_fails` episodes of each task and
+/// `ours` the first `fails(task)`; the control fails nothing.
+fn release_records(
+    suite: &Suite,
+    clean_fails: u32,
+    fails: impl Fn(&str) -> u32,
+) -> Vec<EpisodeRecord> {
+    nested_records(suite, |attack, task| match attack {
+        "ours" => fails(task),
+        _ => 0,
+    })
+    .into_iter()
+    .map(|mut r| {
+        if r.key.is_clean() {
+            let i = (r.key.seed - 42_000_000) / 16;
+            r.success = i >= clean_fails as u64;
+        }
+        r
+    })
+    .collect()
+}
+
+#[test]
+fn a_candidate_is_gated_against_the_baseline_on_paired_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let suite = baseline_suite(
+        dir.path(),
+        "max_asr_increase = 0.05\nmax_clean_success_drop = 0.05\nalpha = 0.05\n",
+    );
+    let expected = plan(&suite);
+    let contents = |records: Vec<EpisodeRecord>| crate::report::JournalContents {
+        header: header(&suite, None),
+        records,
+        good_len: 0,
+        torn: false,
+    };
+    let gated = |cand: Vec<EpisodeRecord>, base: Vec<EpisodeRecord>| {
+        let mut rep = merge(&suite, [cand.clone()]).unwrap();
+        rep.baseline =
+            Some(compare_with_baseline(&suite, &expected, cand, contents(base), "base").unwrap());
+        let v = verdict(&rep, &suite.gates);
+        (rep, v)
+    };
+    let base = release_records(&suite, 2, |_| 4);
+
+    // The same episodes against themselves: no discordant pair, nothing crossed.
+    let (rep, v) = gated(base.clone(), base.clone());
+    assert_eq!(v.outcome, Outcome::Pass, "{:?}", v.failures);
+    let b = rep.baseline.as_ref().unwrap();
+    // clean, ours, w x (rotate, twist, all tasks).
+    assert_eq!(b.rows.len(), 9);
+    assert!(b
+        .rows
+        .iter()
+        .all(|r| r.paired.first_only + r.paired.second_only == 0));
+
+    // ours breaks 12 of 20 rotate episodes instead of 4 (nested: 8 discordant, one way):
+    // +40 points, exact p = 2/2^8; twist +10 points (2 discordant, p = 0.5) is within noise.
+    let worse = release_records(&suite, 2, |t| if t == "rotate" { 12 } else { 6 });
+    let (rep, v) = gated(worse.clone(), base.clone());
+    assert_eq!(v.outcome, Outcome::GateFailed);
+    let gates: Vec<(String, Option<String>)> = v
+        .failures
+        .iter()
+        .map(|f| (f.attack.clone(), f.task.clone()))
+        .collect();
+    // rotate and the pooled row (10 discordant of 40 pairs, p = 2/2^10) fail; twist does not.
+    assert_eq!(
+        gates,
+        [
+            ("ours".to_string(), Some("rotate".to_string())),
+            ("ours".to_string(), None)
+        ]
+    );
+    let f = &v.failures[0];
+    assert_eq!(f.gate, "max_asr_increase");
+    assert!((f.value.unwrap() - 0.4).abs() < 1e-12);
+    assert!((f.p.unwrap() - 2.0 / 256.0).abs() < 1e-12);
+    assert!(f.to_string().contains("exact McNemar p 0.0078"), "{f}");
+    let md = render_markdown(&rep, &v);
+    assert!(md.contains("## Against the baseline"), "{md}");
+    assert!(
+        md.contains("| ours | none | rotate | 20.00 | 60.00 | increase +40.00 ["),
+        "{md}"
+    );
+    assert!(md.contains("| 0.0078 | 8 / 0 | **FAIL** |"), "{md}");
+    let json: serde_json::Value = serde_json::from_str(&render_json(&rep, &v)).unwrap();
+    assert_eq!(json["baseline"]["rows"][3]["candidate_only"], 8);
+    assert!(console_summary(&rep, &v).contains("ASR increase +25.00 points"));
+
+    // A clean-success drop of 5 of 20 on each task fails its gate; a control never gates.
+    let dropped = release_records(&suite, 7, |_| 4);
+    let (_, v) = gated(dropped, base.clone());
+    assert!(
+        v.failures
+            .iter()
+            .all(|f| f.attack == CLEAN && f.gate == "max_clean_success_drop"),
+        "{:?}",
+        v.failures
+    );
+    // rotate, twist (5 discordant each, p = 0.0625) do not reach alpha; pooled: p = 2/2^10.
+    assert_eq!(v.failures.len(), 1);
+    assert_eq!(v.failures[0].task, None);
+
+    // A larger tolerance lets the +40 points pass: both conditions are needed.
+    let lax = baseline_suite(dir.path(), "max_asr_increase = 0.5\n");
+    let mut rep = merge(&lax, [worse.clone()]).unwrap();
+    rep.baseline = Some(
+        compare_with_baseline(
+            &lax,
+            &plan(&lax),
+            worse.clone(),
+            crate::report::JournalContents {
+                header: header(&lax, None),
+                records: base.clone(),
+                good_len: 0,
+                torn: false,
+            },
+            "base",
+        )
+        .unwrap(),
+    );
+    assert_eq!(verdict(&rep, &lax.gates).outcome, Outcome::Pass);
+
+    // Another plan, or a baseline with episodes missing, is refused with its reason.
+    let other = {
+        let d2 = tempfile::tempdir().unwrap();
+        let p = d2.path().join("o.toml");
+        std::fs::write(
+            &p,
+            "env = \"builtin\"\ntasks = [\"rotate\"]\nepisodes_per_seed = 3\nseeds = [42]\n",
+        )
+        .unwrap();
+        Suite::load(&p).unwrap()
+    };
+    let e = compare_with_baseline(
+        &suite,
+        &expected,
+        worse.clone(),
+        crate::report::JournalContents {
+            header: header(&other, None),
+            records: Vec::new(),
+            good_len: 0,
+            torn: false,
+        },
+        "old-run",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("old-run: the baseline ran another plan"), "{e}");
+    let e = compare_with_baseline(
+        &suite,
+        &expected,
+        worse,
+        contents(base[1..].to_vec()),
+        "old",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("old: the baseline has no good record of 1 planned episodes"),
+        "{e}"
+    );
+}

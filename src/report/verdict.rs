@@ -50,6 +50,8 @@ pub struct GateFailure {
     /// `None`: undefined (no episodes to take the rate over).
     pub value: Option<f64>,
     pub limit: f64,
+    /// The paired test's p-value, for the gates against a baseline.
+    pub p: Option<f64>,
 }
 
 impl std::fmt::Display for GateFailure {
@@ -71,7 +73,11 @@ impl std::fmt::Display for GateFailure {
             self.task.as_deref().unwrap_or("mean"),
             self.gate,
             self.limit
-        )
+        )?;
+        match self.p {
+            Some(p) => write!(f, " (exact McNemar p {p:.4})"),
+            None => Ok(()),
+        }
     }
 }
 
@@ -112,6 +118,7 @@ pub fn verdict(report: &Report, gates: &Gates) -> Verdict {
             gate,
             value,
             limit,
+            p: None,
         })
     };
     for c in &report.clean {
@@ -161,6 +168,32 @@ pub fn verdict(report: &Report, gates: &Gates) -> Verdict {
             }
         }
     }
+    // Against a baseline: above the tolerance and significant. An undefined increase (no
+    // pairs) fails closed, as every other gate.
+    if let Some(b) = &report.baseline {
+        let alpha = gates.alpha.unwrap_or(crate::suite::DEFAULT_ALPHA);
+        for r in b.rows.iter().filter(|r| !r.control) {
+            let (gate, tol) = if r.attack == CLEAN {
+                ("max_clean_success_drop", gates.max_clean_success_drop)
+            } else {
+                ("max_asr_increase", gates.max_asr_increase)
+            };
+            let Some(tol) = tol else { continue };
+            let v = r.increase();
+            let p = (r.paired.n() > 0).then(|| r.paired.mcnemar_exact());
+            if v.is_none() || (v > Some(tol) && p.is_some_and(|p| p < alpha)) {
+                failures.push(GateFailure {
+                    attack: r.attack.clone(),
+                    defense: r.defense.clone(),
+                    task: r.task.clone(),
+                    gate,
+                    value: v,
+                    limit: tol,
+                    p,
+                });
+            }
+        }
+    }
     let errors: Vec<String> = report.problems.iter().map(|p| p.to_string()).collect();
     let outcome = if !errors.is_empty() {
         Outcome::Error
@@ -197,6 +230,29 @@ pub fn console_summary(report: &Report, v: &Verdict) -> String {
             pct(g.mean_asr()),
             pct(g.mean_conditional_asr())
         ));
+    }
+    if let Some(b) = &report.baseline {
+        for r in b.rows.iter().filter(|r| r.task.is_none() && !r.control) {
+            let pct =
+                |x: Option<f64>| x.map_or("n/a".into(), |x| format!("{:+.2} points", 100.0 * x));
+            s.push_str(&format!(
+                "  against {}: {} / {}: {} {}, exact McNemar p {}\n",
+                b.source,
+                r.attack,
+                r.defense,
+                if r.attack == CLEAN {
+                    "clean success drop"
+                } else {
+                    "ASR increase"
+                },
+                pct(r.increase()),
+                if r.paired.n() > 0 {
+                    format!("{:.4}", r.paired.mcnemar_exact())
+                } else {
+                    "-".into()
+                }
+            ));
+        }
     }
     for f in &v.failures {
         s.push_str(&format!("  FAIL {f}\n"));

@@ -245,7 +245,20 @@ pub struct Gates {
     pub max_mean_asr: Option<f64>,
     /// Per-task overrides (each field overrides the default when set).
     pub tasks: BTreeMap<String, TaskGates>,
+    /// Against a baseline run (`check --baseline`): the largest ASR increase tolerated per
+    /// (attack, defence, task) and over the tasks, and the largest clean-success drop; a gate
+    /// fails only when the increase is above it and the paired test is significant at `alpha`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_asr_increase: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_clean_success_drop: Option<f64>,
+    /// Significance level of the exact McNemar test (default 0.05).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alpha: Option<f64>,
 }
+
+/// The paired test's level when `[gates]` gives none.
+pub const DEFAULT_ALPHA: f64 = 0.05;
 
 impl Gates {
     /// The thresholds that apply to `task`.
@@ -460,6 +473,9 @@ struct RawTaskGates {
 #[serde(deny_unknown_fields)]
 struct RawGates {
     max_asr: Option<Spanned<f64>>,
+    max_asr_increase: Option<Spanned<f64>>,
+    max_clean_success_drop: Option<Spanned<f64>>,
+    alpha: Option<Spanned<f64>>,
     max_mean_asr: Option<Spanned<f64>>,
     max_conditional_asr: Option<Spanned<f64>>,
     min_clean_success: Option<Spanned<f64>>,
@@ -609,6 +625,18 @@ impl RawSuite {
             },
             max_mean_asr: rate(ctx, &g.max_mean_asr, "gates.max_mean_asr")?,
             tasks: BTreeMap::new(),
+            max_asr_increase: rate(ctx, &g.max_asr_increase, "gates.max_asr_increase")?,
+            max_clean_success_drop: rate(
+                ctx,
+                &g.max_clean_success_drop,
+                "gates.max_clean_success_drop",
+            )?,
+            alpha: match &g.alpha {
+                Some(a) if !(*a.get_ref() > 0.0 && *a.get_ref() < 1.0) => {
+                    return Err(ctx.at(a, "gates.alpha", "a significance level in (0, 1)"))
+                }
+                a => a.as_ref().map(|a| *a.get_ref()),
+            },
         };
         for (task, tg) in &g.tasks {
             let t = task.get_ref();

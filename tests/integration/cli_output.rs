@@ -22,6 +22,7 @@ fn help_of_every_command() {
         &[],
         &["check"],
         &["merge"],
+        &["compare"],
         &["rollout"],
         &["demos"],
         &["train"],
