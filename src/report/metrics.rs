@@ -558,9 +558,15 @@ impl Report {
             suite
                 .attacks
                 .iter()
-                .filter(|a| a.name == entry || a.group.as_deref() == Some(entry))
+                .filter(|a| {
+                    a.name == entry || a.group.as_deref() == Some(entry) || a.label == entry
+                })
                 .map(|a| match &a.spec {
                     crate::suite::AttackSpec::Gcg(b) => (b.seed, a.name.clone()),
+                    // A frozen prefix keeps the seed it was optimised with.
+                    crate::suite::AttackSpec::Frozen { prefix, .. } => {
+                        (prefix.seed.unwrap_or(0), a.name.clone())
+                    }
                     _ => (0, a.name.clone()),
                 })
                 .collect()

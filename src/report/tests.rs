@@ -972,7 +972,10 @@ fn named_comparisons_pair_any_two_entries() {
 
     // Named entries must exist and differ; a pair is two names.
     for (compare, want) in [
-        ("[[\"gcg\", \"nope\"]]", "no attack or seed list `nope`"),
+        (
+            "[[\"gcg\", \"nope\"]]",
+            "no attack, seed list or label `nope`",
+        ),
         ("[[\"gcg\", \"gcg\"]]", "an attack against itself"),
         ("[[\"gcg\"]]", "a pair"),
     ] {

@@ -286,8 +286,9 @@ pub struct Suite {
     pub gates: Gates,
     /// The experiment's table, shown first in the reports (`[table]`); presentation only.
     pub table: Option<TableSpec>,
-    /// Pairs of attack entries (a seed list's name or an attack's) the reports compare on
-    /// paired episodes, besides ours against the best baseline (`compare = [["a", "b"]]`).
+    /// Pairs of attack entries (an attack's name, a seed list's or a label) the reports
+    /// compare on paired episodes, besides ours against the best baseline
+    /// (`compare = [["a", "b"]]`).
     pub compare: Vec<(String, String)>,
 }
 
@@ -676,9 +677,13 @@ impl RawSuite {
                 let n = x.get_ref();
                 if !attacks
                     .iter()
-                    .any(|t| &t.name == n || t.group.as_ref() == Some(n))
+                    .any(|t| &t.name == n || t.group.as_ref() == Some(n) || &t.label == n)
                 {
-                    return Err(ctx.at(x, "compare", format!("no attack or seed list `{n}`")));
+                    return Err(ctx.at(
+                        x,
+                        "compare",
+                        format!("no attack, seed list or label `{n}`"),
+                    ));
                 }
             }
             if a.get_ref() == b.get_ref() {
