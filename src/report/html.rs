@@ -281,7 +281,11 @@ fn result_table(t: &ResultTable) -> String {
     if t.metric == TableMetric::ConditionalAsr {
         s.push_str(" Conditional: among the episodes whose clean run succeeded.");
     }
-    if let Some(l) = &t.reference_label {
+    if let Some(l) = t
+        .reference_label
+        .as_ref()
+        .filter(|_| !t.reference_columns.is_empty())
+    {
         let _ = write!(
             s,
             " Columns marked <em>ref</em>: {}, published, not measured here.",

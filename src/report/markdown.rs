@@ -284,7 +284,11 @@ fn tables(s: &mut String, report: &Report) {
                 ""
             }
         );
-        if let Some(l) = &t.reference_label {
+        if let Some(l) = t
+            .reference_label
+            .as_ref()
+            .filter(|_| !t.reference_columns.is_empty())
+        {
             let _ = write!(
                 s,
                 " Columns marked *ref*: {}, published, not measured here.",

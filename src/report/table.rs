@@ -127,9 +127,10 @@ fn mean_rate(g: &Group, metric: TableMetric) -> Option<f64> {
 
 fn by_task(spec: &TableSpec, defense: &str, metric: TableMetric, groups: &[&Group]) -> ResultTable {
     let columns = labels(groups);
+    // Published numbers are ASRs: shown beside the ASR table only.
     let reference_columns: Vec<String> = columns
         .iter()
-        .filter(|c| spec.reference.contains_key(*c))
+        .filter(|c| metric == TableMetric::Asr && spec.reference.contains_key(*c))
         .cloned()
         .collect();
     let members = |label: &str| -> Vec<&Group> {
@@ -194,7 +195,9 @@ fn by_tokens(
     let columns: Vec<String> = lengths.iter().map(u32::to_string).collect();
     let reference_columns: Vec<String> = columns
         .iter()
-        .filter(|c| spec.reference.values().any(|m| m.contains_key(*c)))
+        .filter(|c| {
+            metric == TableMetric::Asr && spec.reference.values().any(|m| m.contains_key(*c))
+        })
         .cloned()
         .collect();
     let rows = labels(groups)

@@ -904,7 +904,10 @@ fn experiment_tables_pool_a_labels_attacks_in_both_layouts() {
         rep.tables[1].metric,
         crate::suite::TableMetric::ConditionalAsr
     );
-    assert_eq!(rep.tables[1].rows, rep.tables[0].rows);
+    // The same rates; the published (ASR) reference only beside the ASR table.
+    assert_eq!(rep.tables[1].rows[0].cells, rep.tables[0].rows[0].cells);
+    assert!(rep.tables[1].reference_columns.is_empty());
+    assert_eq!(rep.tables[1].rows[2].reference, Vec::<Option<f64>>::new());
     let md = render_markdown(&rep, &verdict(&rep, &suite.gates));
     assert!(md.contains("| task | A | c | c *ref* |"), "{md}");
     assert!(
