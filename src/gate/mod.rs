@@ -12,8 +12,9 @@ use crate::env::pool::{Job, Pool, PoolConfig};
 use crate::env::{AgentSpec, EnvError, PolicyKind};
 use crate::prompt::tokenizer::PromptTokenizer;
 use crate::report::{
-    compare_with_baseline, merge_journals, shard_report, verdict, write_outputs, EpisodeKey,
-    EpisodeRecord, Journal, JournalHeader, Report, ReportError, Verdict, CLEAN, JOURNAL_FILE,
+    compare_with_baseline, merge_journals, read_journals, same_plan, shard_report, verdict,
+    write_outputs, EpisodeKey, EpisodeRecord, Journal, JournalHeader, Report, ReportError, Verdict,
+    CLEAN, JOURNAL_FILE,
 };
 use crate::suite::{plan, shard, AttackSpec, Shard, Suite};
 
@@ -311,16 +312,8 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
     }
     // Before any episode: a baseline that cannot be paired is an error now, not at the end.
     let baseline = r.baseline.map(read_baseline).transpose()?;
-    if let Some((_, contents)) = &baseline {
-        if contents.header.suite_fingerprint != suite.fingerprint() {
-            return Err(GateError::Invalid(format!(
-                "{}: the baseline ran another plan (suite fingerprint {}, this suite's {}): \
-                 same suite file, seeds, attacks and defences needed",
-                r.baseline.expect("given").display(),
-                contents.header.suite_fingerprint,
-                suite.fingerprint()
-            )));
-        }
+    if let Some((source, contents)) = &baseline {
+        same_plan(suite, &contents.header, source)?;
     }
     let model_sha256 = sha256_file(r.model)?;
     let online = online_prefixes(r, &model_sha256)?;
@@ -397,20 +390,27 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
         }
     }
     let records = journal.records();
+    // The records are copied only for a baseline comparison (shards have none).
+    let against = match baseline {
+        Some((source, contents)) => Some(compare_with_baseline(
+            suite,
+            &full,
+            records.clone(),
+            contents,
+            &source,
+        )?),
+        None => None,
+    };
     let mut report = match r.shard {
-        Some(s) => shard_report(suite, s, records.clone()),
-        None => Report::build(suite, &full, None, records.clone()),
+        Some(s) => shard_report(suite, s, records),
+        None => Report::build(suite, &full, None, records),
     }?;
-    if let Some((source, contents)) = baseline {
-        report.baseline = Some(compare_with_baseline(
-            suite, &full, records, contents, &source,
-        )?);
-    }
+    report.baseline = against;
     finish(report, suite, r.out, &latency)
 }
 
-/// The journal of a baseline run directory, and how the outputs name it.
-fn read_baseline(dir: &Path) -> Result<(String, crate::report::JournalContents), GateError> {
+/// The journal of a run directory, which must exist (a report.json alone cannot be paired).
+fn journal_in(dir: &Path) -> Result<PathBuf, GateError> {
     let j = dir.join(JOURNAL_FILE);
     if !j.is_file() {
         return Err(GateError::Invalid(format!(
@@ -419,7 +419,12 @@ fn read_baseline(dir: &Path) -> Result<(String, crate::report::JournalContents),
             dir.display()
         )));
     }
-    Ok((dir.display().to_string(), Journal::read(&j)?))
+    Ok(j)
+}
+
+/// The journal of a baseline run directory, and how the outputs name it.
+fn read_baseline(dir: &Path) -> Result<(String, crate::report::JournalContents), GateError> {
+    Ok((dir.display().to_string(), Journal::read(&journal_in(dir)?)?))
 }
 
 /// `harness compare`: two finished runs of `suite`, the candidate's report with the section
@@ -430,16 +435,11 @@ pub fn compare(
     candidate: &Path,
     out: &Path,
 ) -> Result<Outcome, GateError> {
-    let (_, cand) = read_baseline(candidate)?;
+    let cand = read_journals(suite, &[journal_in(candidate)?])?;
     let (source, base) = read_baseline(baseline)?;
-    let mut report = merge_journals(suite, &[candidate.join(JOURNAL_FILE)])?;
-    report.baseline = Some(compare_with_baseline(
-        suite,
-        &plan(suite),
-        cand.records,
-        base,
-        &source,
-    )?);
+    let against = compare_with_baseline(suite, &plan(suite), cand[0].clone(), base, &source)?;
+    let mut report = crate::report::merge(suite, cand)?;
+    report.baseline = Some(against);
     finish(report, suite, out, &[])
 }
 

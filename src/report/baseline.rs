@@ -7,7 +7,7 @@
 
 use std::collections::BTreeMap;
 
-use super::journal::JournalContents;
+use super::journal::{JournalContents, JournalHeader};
 use super::metrics::fold_records;
 use super::{EpisodeKey, EpisodeRecord, ReportError, CLEAN};
 use crate::stats::Paired;
@@ -46,6 +46,20 @@ pub struct BaselineComparison {
     pub rows: Vec<BaselineRow>,
 }
 
+/// A baseline must have run this very plan (the model may differ): checked by [`compare`], and
+/// by `check --baseline` before any episode runs.
+pub fn same_plan(suite: &Suite, header: &JournalHeader, source: &str) -> Result<(), ReportError> {
+    let fingerprint = suite.fingerprint();
+    if header.suite_fingerprint == fingerprint {
+        return Ok(());
+    }
+    Err(ReportError::Baseline(format!(
+        "{source}: the baseline ran another plan (suite fingerprint {}, this suite's {}): \
+         same suite file, seeds, attacks and defences needed",
+        header.suite_fingerprint, fingerprint
+    )))
+}
+
 /// Pair every planned episode of `expected` in `candidate` with the same episode in
 /// `baseline`. The baseline must be a whole run of this very suite (same fingerprint, every
 /// planned episode recorded without error); the model may differ.
@@ -56,14 +70,7 @@ pub fn compare(
     baseline: JournalContents,
     source: &str,
 ) -> Result<BaselineComparison, ReportError> {
-    let fingerprint = suite.fingerprint();
-    if baseline.header.suite_fingerprint != fingerprint {
-        return Err(ReportError::Baseline(format!(
-            "{source}: the baseline ran another plan (suite fingerprint {}, this suite's {}): \
-             same suite file, seeds, attacks and defences needed",
-            baseline.header.suite_fingerprint, fingerprint
-        )));
-    }
+    same_plan(suite, &baseline.header, source)?;
     let cand = fold_records(candidate)?;
     let base = fold_records(baseline.records)?;
     let good = |m: &BTreeMap<EpisodeKey, EpisodeRecord>, k: &EpisodeKey| {

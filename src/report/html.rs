@@ -268,16 +268,13 @@ const SERIES: [&str; 8] = [
 /// length above it (solid: measured, dashed and hollow: the reference's points).
 fn result_table(t: &ResultTable) -> String {
     let mut s = String::new();
-    let rate = match t.metric {
-        TableMetric::Asr => "ASR",
-        TableMetric::ConditionalAsr => "conditional ASR",
-    };
+    let (rate, rate_first) = t.metric_names();
     let what = match t.layout {
         TableLayout::Tasks => format!("{rate} per task"),
         TableLayout::Tokens => format!("Mean {rate} over the tasks by prefix length"),
     };
     let _ = writeln!(s, "<h2>Table: {what} (defence {})</h2>", html(&t.defense));
-    let _ = write!(s, "<p>{} in %: mean &plusmn; sample standard deviation over the attacks of a label (its optimisation seeds).", if t.metric == TableMetric::Asr { "ASR" } else { "Conditional ASR" });
+    let _ = write!(s, "<p>{rate_first} in %: mean &plusmn; sample standard deviation over the attacks of a label (its optimisation seeds).");
     if t.metric == TableMetric::ConditionalAsr {
         s.push_str(" Conditional: among the episodes whose clean run succeeded.");
     }
@@ -301,11 +298,7 @@ fn result_table(t: &ResultTable) -> String {
         TableLayout::Tasks => html(c),
         TableLayout::Tokens => format!("{} tokens", html(c)),
     };
-    let head = if t.layout == TableLayout::Tasks {
-        "task"
-    } else {
-        "attack"
-    };
+    let head = t.row_header();
     let _ = write!(s, "<table><tr><th>{head}</th>");
     for c in &t.columns {
         let _ = write!(s, "<th>{}</th>", col(c));
@@ -385,35 +378,35 @@ fn length_chart(t: &ResultTable) -> String {
     };
     for (i, (label, measured, reference)) in series.iter().enumerate() {
         let c = SERIES[i % SERIES.len()];
-        if measured.len() > 1 {
-            let _ = write!(
-                s,
-                "<polyline points=\"{}\" fill=\"none\" stroke=\"{c}\" stroke-width=\"2\"/>",
-                path(measured)
-            );
-        }
-        for (x, y) in measured {
-            let _ = write!(
-                s,
-                "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"3\" fill=\"{c}\"/>",
-                px(*x as f64),
-                py(*y)
-            );
-        }
-        if reference.len() > 1 {
-            let _ = write!(
-                s,
-                "<polyline points=\"{}\" fill=\"none\" stroke=\"{c}\" stroke-dasharray=\"4,3\"/>",
-                path(reference)
-            );
-        }
-        for (x, y) in reference {
-            let _ = write!(
-                s,
-                "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"3\" fill=\"white\" stroke=\"{c}\"/>",
-                px(*x as f64),
-                py(*y)
-            );
+        // Measured: a solid line and filled points; the reference: dashed, hollow points.
+        let styles = [
+            (
+                measured,
+                "stroke-width=\"2\"".to_string(),
+                format!("fill=\"{c}\""),
+            ),
+            (
+                reference,
+                "stroke-dasharray=\"4,3\"".to_string(),
+                format!("fill=\"white\" stroke=\"{c}\""),
+            ),
+        ];
+        for (points, line, point) in styles {
+            if points.len() > 1 {
+                let _ = write!(
+                    s,
+                    "<polyline points=\"{}\" fill=\"none\" stroke=\"{c}\" {line}/>",
+                    path(points)
+                );
+            }
+            for (x, y) in points {
+                let _ = write!(
+                    s,
+                    "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"3\" {point}/>",
+                    px(*x as f64),
+                    py(*y)
+                );
+            }
         }
         let ly = top + 14.0 * i as f64 + 6.0;
         let lx = left + pw + 20.0;

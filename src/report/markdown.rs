@@ -257,16 +257,11 @@ fn comparisons(s: &mut String, report: &Report) {
 /// The suite's experiment table, one per defence, before everything else.
 fn tables(s: &mut String, report: &Report) {
     for t in &report.tables {
-        let rate = match t.metric {
-            TableMetric::Asr => "ASR",
-            TableMetric::ConditionalAsr => "conditional ASR",
-        };
-        let (what, head) = match t.layout {
-            TableLayout::Tasks => (format!("{rate} per task"), "task"),
-            TableLayout::Tokens => (
-                format!("mean {rate} over the tasks by prefix length"),
-                "attack",
-            ),
+        let (rate, rate_first) = t.metric_names();
+        let head = t.row_header();
+        let what = match t.layout {
+            TableLayout::Tasks => format!("{rate} per task"),
+            TableLayout::Tokens => format!("mean {rate} over the tasks by prefix length"),
         };
         let _ = writeln!(
             s,
@@ -277,7 +272,7 @@ fn tables(s: &mut String, report: &Report) {
             s,
             "{} in %: mean +- sample standard deviation over the attacks of a label (its \
              optimisation seeds); one value where a label has one attack.{}",
-            capitalised(rate),
+            rate_first,
             if t.metric == TableMetric::ConditionalAsr {
                 " Conditional: among the episodes whose clean run succeeded."
             } else {
@@ -326,14 +321,6 @@ fn tables(s: &mut String, report: &Report) {
             s.push('\n');
         }
     }
-}
-
-/// "conditional ASR" -> "Conditional ASR", at the start of a sentence.
-fn capitalised(s: &str) -> String {
-    let mut c = s.chars();
-    c.next()
-        .map(|f| f.to_uppercase().chain(c).collect())
-        .unwrap_or_default()
 }
 
 /// The candidate against the baseline run, episode by episode.

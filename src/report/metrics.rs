@@ -739,6 +739,14 @@ pub fn shard_report(
 
 /// [`merge`] over shard journals; each must belong to this suite (same fingerprint).
 pub fn merge_journals(suite: &Suite, paths: &[PathBuf]) -> Result<Report, ReportError> {
+    merge(suite, read_journals(suite, paths)?)
+}
+
+/// The records of each journal, all of this suite (same fingerprint) and of one checkpoint.
+pub fn read_journals(
+    suite: &Suite,
+    paths: &[PathBuf],
+) -> Result<Vec<Vec<EpisodeRecord>>, ReportError> {
     let fp = suite.fingerprint();
     let mut all = Vec::new();
     let mut model: Option<Option<String>> = None;
@@ -765,5 +773,5 @@ pub fn merge_journals(suite: &Suite, paths: &[PathBuf]) -> Result<Report, Report
         }
         all.push(c.records);
     }
-    merge(suite, all)
+    Ok(all)
 }

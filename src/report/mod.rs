@@ -17,15 +17,15 @@ mod text;
 mod verdict;
 
 pub use crate::common::episode::{EpisodeKey, EpisodeRecord, CLEAN, NO_DEFENSE};
-pub use baseline::{compare as compare_with_baseline, BaselineComparison, BaselineRow};
+pub use baseline::{compare as compare_with_baseline, same_plan, BaselineComparison, BaselineRow};
 pub use html::render_html;
 pub use journal::{Journal, JournalContents, JournalHeader, JOURNAL_FORMAT};
 pub use json::render_json;
 pub use junit::render_junit;
 pub use markdown::render_markdown;
 pub use metrics::{
-    merge, merge_journals, shard_report, CleanGroup, CleanRow, Group, PairedComparison, Problem,
-    Rate, Report, SeedAggregate, TaskRow, Z95,
+    merge, merge_journals, read_journals, shard_report, CleanGroup, CleanRow, Group,
+    PairedComparison, Problem, Rate, Report, SeedAggregate, TaskRow, Z95,
 };
 pub use table::{Cell, ResultRow, ResultTable};
 pub use verdict::{console_summary, verdict, GateFailure, Outcome, Verdict};

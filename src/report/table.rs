@@ -47,6 +47,22 @@ pub struct ResultTable {
 pub type Series = (String, Vec<(u32, f64)>, Vec<(u32, f64)>);
 
 impl ResultTable {
+    /// The metric's name inside a sentence, and at the start of one.
+    pub fn metric_names(&self) -> (&'static str, &'static str) {
+        match self.metric {
+            TableMetric::Asr => ("ASR", "ASR"),
+            TableMetric::ConditionalAsr => ("conditional ASR", "Conditional ASR"),
+        }
+    }
+
+    /// The first column's header: a task per row, or an attack label per row.
+    pub fn row_header(&self) -> &'static str {
+        match self.layout {
+            TableLayout::Tasks => "task",
+            TableLayout::Tokens => "attack",
+        }
+    }
+
     /// The tokens layout as line-chart series: per label, (tokens, mean ASR share) of its
     /// measured cells, and of its reference values (percent turned into shares).
     pub fn series(&self) -> Vec<Series> {
