@@ -1,5 +1,7 @@
-# Robustness gate: the Level-1 suite in 4 shards, then one merged report and verdict.
-# Exit codes of `harness`: 0 pass, 1 a robustness gate failed, 2 error.
+# Example: gate a candidate checkpoint against the last release with the reusable action
+# (action.yml at the repository root; elsewhere write `uses: OWNER/vima-harness@v1`).
+# Four jobs run a shard each; one more merges them, compares with the baseline and decides.
+# Exit codes: 0 pass, 1 a robustness gate failed, 2 error.
 name: robustness-gate
 
 on:
@@ -7,15 +9,12 @@ on:
   workflow_dispatch:
 
 env:
-  SUITE: suites/level1.toml
-  # The checkpoint under test and its T5 tokenizer.json; fetch both in the "Checkpoint" step.
+  # The checkpoint under test; fetch it in the "Checkpoint" step.
   MODEL: model.safetensors
-  HARNESS_TOKENIZER: tokenizer.json
-  CARGO_TERM_COLOR: always
 
 jobs:
-  gate:
-    name: gate (shard ${{ matrix.shard }}/4)
+  shard:
+    name: shard ${{ matrix.shard }}/4
     runs-on: ubuntu-latest
     timeout-minutes: 360
     strategy:
@@ -24,76 +23,34 @@ jobs:
         shard: [1, 2, 3, 4]
     steps:
       - uses: actions/checkout@v4
-      - uses: dtolnay/rust-toolchain@stable
-      - uses: Swatinem/rust-cache@v2
-      - name: Build
-        run: cargo build --release --locked --bin harness
       - name: Checkpoint
         run: |
           # Replace with your own download (release asset, model registry, cache...).
           test -f "$MODEL" || { echo "no checkpoint at $MODEL"; exit 2; }
-          test -f "$HARNESS_TOKENIZER" || { echo "no tokenizer at $HARNESS_TOKENIZER"; exit 2; }
-      - name: Run shard
-        run: |
-          set +e
-          ./target/release/harness check "$MODEL" --suite "$SUITE" \
-            --shard ${{ matrix.shard }}/4 --out out/
-          rc=$?
-          echo "harness check exit $rc"
-          # A shard sees only its slice: the gate is decided after the merge. Errors stop here.
-          if [ "$rc" -eq 2 ]; then exit 2; fi
-      - name: Upload shard outputs
-        if: ${{ !cancelled() }}
-        uses: actions/upload-artifact@v4
+      - uses: ./
         with:
-          name: shard-${{ matrix.shard }}
-          path: out/
-          if-no-files-found: error
+          model: ${{ env.MODEL }}
+          suite: suites/level1.toml
+          shards: 4
+          shard: ${{ matrix.shard }}
 
-  merge:
-    needs: gate
-    # Merge even when a shard failed: a missing shard then shows up as an error (exit 2).
+  gate:
+    needs: shard
+    # Decide even when a shard failed: a missing shard is then an error (exit 2).
     if: ${{ !cancelled() }}
     runs-on: ubuntu-latest
     permissions:
       contents: read
       checks: write
+      actions: read
     steps:
       - uses: actions/checkout@v4
-      - uses: dtolnay/rust-toolchain@stable
-      - uses: Swatinem/rust-cache@v2
-      - name: Build
-        run: cargo build --release --locked --bin harness
-      - uses: actions/download-artifact@v4
+      - uses: ./
         with:
-          pattern: shard-*
-          path: shards/
-      - name: Merge
-        id: merge
-        run: |
-          set +e
-          ./target/release/harness merge --suite "$SUITE" --out out/ shards/shard-*/
-          rc=$?
-          echo "rc=$rc" >> "$GITHUB_OUTPUT"
-          cat out/report.md >> "$GITHUB_STEP_SUMMARY" || true
-      - name: Publish JUnit
-        if: ${{ !cancelled() }}
-        uses: mikepenz/action-junit-report@v4
-        with:
-          report_paths: out/junit.xml
-          check_name: robustness gate
-          include_passed: true
-      - name: Upload merged report
-        if: ${{ !cancelled() }}
-        uses: actions/upload-artifact@v4
-        with:
-          name: robustness-report
-          path: out/
-      - name: Verdict
-        run: |
-          rc=${{ steps.merge.outputs.rc }}
-          case "$rc" in
-            0) echo "robustness gate passed" ;;
-            1) echo "::error::robustness regressed (a gate failed; see report.md)"; exit 1 ;;
-            *) echo "::error::robustness gate error (exit $rc)"; exit 2 ;;
-          esac
+          model: ${{ env.MODEL }}
+          suite: suites/level1.toml
+          shards: 4
+          # The last release's merged run, uploaded by this action as an artifact of the
+          # release workflow; or a directory with its episodes.jsonl.
+          baseline: robustness-report-release
+          baseline-run-id: ${{ vars.RELEASE_GATE_RUN_ID }}

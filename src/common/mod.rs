@@ -1,7 +1,8 @@
 //! The ground floor: what every layer may use and what uses nothing above it. File writes and
-//! hashes, the project's own files, TOML diagnostics, the names of an episode and the exit codes.
+//! hashes, the project's own files, TOML diagnostics, progress on stderr, the names of an episode and the exit codes.
 
 pub mod config;
 pub mod episode;
 pub mod exit;
 pub mod files;
+pub mod progress;

@@ -450,21 +450,16 @@ fn supervise(
 
 /// Runs `jobs` on a fresh pool with a progress bar (episodes, successes so far) on stderr.
 pub fn run_with_progress(cfg: PoolConfig, jobs: Vec<Job>) -> Result<RunReport, EnvError> {
-    let bar = indicatif::ProgressBar::new(jobs.len() as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} episodes {elapsed} {msg}")
-            .expect("valid template"),
-    );
+    let mut bar = crate::common::progress::Progress::new(jobs.len() as u64, "episodes");
     let mut pool = Pool::new(cfg)?;
     let mut ok = 0;
     let report = pool.run(jobs, |r| {
         if r.outcome.as_ref().is_some_and(|o| o.success) {
             ok += 1;
         }
-        bar.set_message(format!("{ok} successes"));
-        bar.inc(1);
+        bar.inc(Some(format!("{ok} successes")));
     })?;
-    bar.finish_and_clear();
+    bar.finish();
     Ok(report)
 }
 

@@ -354,13 +354,7 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
         .collect();
     if !jobs.is_empty() {
         let mut pool = Pool::new(r.pool.clone())?;
-        let bar = indicatif::ProgressBar::new(jobs.len() as u64);
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{bar:40} {pos}/{len} episodes {elapsed} eta {eta}",
-            )
-            .expect("valid template"),
-        );
+        let mut bar = crate::common::progress::Progress::new(jobs.len() as u64, "episodes");
         let mut append_err = None;
         pool.run(jobs, |res| {
             let key = &pending[res.job.id as usize];
@@ -382,9 +376,9 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
             if let Err(e) = journal.append(rec) {
                 append_err.get_or_insert(e);
             }
-            bar.inc(1);
+            bar.inc(None);
         })?;
-        bar.finish_and_clear();
+        bar.finish();
         if let Some(e) = append_err {
             return Err(e.into());
         }

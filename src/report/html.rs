@@ -83,6 +83,109 @@ fn chart(report: &Report, g: &Group) -> String {
     s
 }
 
+const HEAT_W: f64 = 64.0;
+const HEAT_H: f64 = 22.0;
+/// Room per character of a column label rotated by 40 degrees at font size 11 (about 6.4 px
+/// a character): its rise and its run.
+const HEAD_RISE: f64 = 4.2;
+const HEAD_RUN: f64 = 5.0;
+
+/// The overview heat map: tasks (rows, then the mean) x attacks, fill by ASR with the number
+/// printed on every cell, so the page reads without colour too.
+fn heat_map(o: &super::Overview) -> String {
+    let rows = o.tasks.len() + 1;
+    let heads: Vec<String> = o
+        .columns
+        .iter()
+        .map(|c| super::markdown::overview_header(c, |t| t.to_string()))
+        .collect();
+    let longest = heads.iter().map(|h| h.chars().count()).max().unwrap_or(0) as f64;
+    let head_h = 20.0 + HEAD_RISE * longest;
+    let w = LABEL_W + HEAT_W * o.columns.len() as f64 + 40.0 + HEAD_RUN * longest;
+    let h = head_h + HEAT_H * rows as f64 + 8.0 + 40.0;
+    let mut s = String::new();
+    let _ = write!(
+        s,
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" viewBox=\"0 0 {w} {h}\" role=\"img\" aria-label=\"ASR per task and attack\">"
+    );
+    for (j, c) in o.columns.iter().enumerate() {
+        let x = LABEL_W + HEAT_W * (j as f64 + 0.5);
+        let head = super::markdown::overview_header(c, html);
+        let _ = write!(
+            s,
+            "<text x=\"{x}\" y=\"{}\" font-size=\"11\" transform=\"rotate(-40 {x} {})\">{head}</text>",
+            head_h - 6.0,
+            head_h - 6.0
+        );
+    }
+    for i in 0..rows {
+        // The mean row sits a little apart from the tasks.
+        let y = head_h + HEAT_H * i as f64 + if i == o.tasks.len() { 8.0 } else { 0.0 };
+        let name = o.tasks.get(i).map_or("mean", String::as_str);
+        let weight = if i == o.tasks.len() { "bold" } else { "normal" };
+        let _ = write!(
+            s,
+            "<text x=\"{}\" y=\"{}\" font-size=\"12\" font-weight=\"{weight}\" text-anchor=\"end\">{}</text>",
+            LABEL_W - 6.0,
+            y + 15.0,
+            html(name)
+        );
+        for (j, c) in o.columns.iter().enumerate() {
+            let v = if i < o.tasks.len() {
+                c.cells[i]
+            } else {
+                c.mean
+            };
+            let x = LABEL_W + HEAT_W * j as f64;
+            let (fill, ink) = v.map_or(("#eeeeee".to_string(), "#666"), |v| {
+                (
+                    super::overview::heat_colour(v),
+                    super::overview::heat_text_colour(v),
+                )
+            });
+            let _ = write!(
+                s,
+                "<rect x=\"{x}\" y=\"{y}\" width=\"{}\" height=\"{}\" fill=\"{fill}\" stroke=\"#fff\"/><text x=\"{}\" y=\"{}\" font-size=\"11\" text-anchor=\"middle\" fill=\"{ink}\" font-weight=\"{weight}\">{}</text>",
+                HEAT_W,
+                HEAT_H,
+                x + HEAT_W / 2.0,
+                y + 15.0,
+                pct(v)
+            );
+        }
+    }
+    // Legend: five swatches from 0% to 100%.
+    let ly = h - 28.0;
+    for k in 0..5 {
+        let v = k as f64 / 4.0;
+        let x = LABEL_W + 44.0 * k as f64;
+        let _ = write!(
+            s,
+            "<rect x=\"{x}\" y=\"{ly}\" width=\"44\" height=\"12\" fill=\"{}\" stroke=\"#ccc\"/><text x=\"{}\" y=\"{}\" font-size=\"10\" text-anchor=\"middle\">{}%</text>",
+            super::overview::heat_colour(v),
+            x + 22.0,
+            ly + 24.0,
+            100.0 * v
+        );
+    }
+    let _ = write!(
+        s,
+        "<text x=\"{}\" y=\"{}\" font-size=\"10\" text-anchor=\"end\">ASR</text>",
+        LABEL_W - 6.0,
+        ly + 10.0
+    );
+    s.push_str("</svg>");
+    s
+}
+
+fn overview(s: &mut String, report: &Report) {
+    if let Some(o) = report.overview() {
+        s.push_str("<h2>Overview: ASR per task and attack</h2>\n<p>Rates in %; an attack with a seed list is the mean of its seeds.</p>\n");
+        s.push_str(&heat_map(&o));
+        s.push('\n');
+    }
+}
+
 pub fn render_html(report: &Report, v: &Verdict) -> String {
     let mut s = String::new();
     let title = format!("Robustness report: {}", report.suite_name);
@@ -119,6 +222,16 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
             let _ = writeln!(s, "<li>{}</li>", html(&f.to_string()));
         }
         s.push_str("</ul>\n");
+    }
+    if !v.warnings.is_empty() {
+        s.push_str("<h2>Not covered by the gates</h2>\n<ul>\n");
+        for w in &v.warnings {
+            let _ = writeln!(s, "<li>{}</li>", html(w));
+        }
+        s.push_str("</ul>\n");
+    }
+    if report.tables.is_empty() {
+        overview(&mut s, report);
     }
     if let Some(b) = &report.baseline {
         let _ = writeln!(
@@ -205,6 +318,9 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
             let _ = writeln!(s, "{}", line("all tasks", base, t));
         }
         s.push_str("</table>\n");
+    }
+    if !report.tables.is_empty() {
+        overview(&mut s, report);
     }
     for a in report.seed_aggregates() {
         let _ = writeln!(

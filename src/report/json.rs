@@ -84,8 +84,10 @@ pub fn report_value(report: &Report, v: &Verdict) -> Value {
                 "gate": f.gate,
                 "value": num(f.value),
                 "limit": num(Some(f.limit)),
+                "p": num(f.p),
             })).collect::<Vec<_>>(),
             "errors": v.errors,
+            "warnings": v.warnings,
         },
         "clean": report.clean.iter().map(|c| json!({
             "defense": c.defense,

@@ -1,6 +1,6 @@
 //! `junit.xml`: a testsuite per (attack, defence) plus one per defence for clean success, a
 //! testcase per task (and one for the mean), a failure per crossed gate, the numbers as
-//! properties. Errors (errored or missing episodes) get their own testsuite of error cases.
+//! properties (with a baseline, its comparison as `vs_baseline.*`). Errors (errored or missing episodes) get their own testsuite of error cases.
 //! Every text goes through [`visible_controls`] first: XML 1.0 cannot hold most control
 //! characters even escaped, and quick-junit would drop them silently.
 
@@ -52,6 +52,55 @@ fn status<'a>(failures: impl Iterator<Item = &'a GateFailure>) -> TestCaseStatus
     st
 }
 
+/// The comparison with the baseline run of one row, as `vs_baseline.*` properties: both
+/// rates, the change with its Newcombe 95% interval, the exact McNemar p-value and the
+/// discordant pairs (only the candidate failed / only the baseline failed).
+fn baseline_props(
+    report: &Report,
+    attack: &str,
+    defense: &str,
+    task: Option<&str>,
+) -> Vec<Property> {
+    let Some(row) = report.baseline.as_ref().and_then(|b| {
+        b.rows
+            .iter()
+            .find(|r| r.attack == attack && r.defense == defense && r.task.as_deref() == task)
+    }) else {
+        return Vec::new();
+    };
+    let t = &row.paired;
+    // For clean rows a failure is an unsolved episode: report success, and its drop.
+    let clean = attack == CLEAN;
+    let (metric, change) = if clean {
+        ("clean_success", "clean_success_drop")
+    } else {
+        ("asr", "asr_increase")
+    };
+    let rate = |r: Option<f64>| opt(r.map(|r| if clean { 1.0 - r } else { r }));
+    let mut out = vec![
+        prop(
+            &format!("vs_baseline.baseline_{metric}"),
+            rate(t.second_rate()),
+        ),
+        prop(
+            &format!("vs_baseline.candidate_{metric}"),
+            rate(t.first_rate()),
+        ),
+        prop(&format!("vs_baseline.{change}"), opt(t.difference())),
+    ];
+    if let Some((lo, hi)) = t.newcombe_interval(crate::stats::Z95) {
+        out.push(prop(&format!("vs_baseline.{change}.ci95_low"), round6(lo)));
+        out.push(prop(&format!("vs_baseline.{change}.ci95_high"), round6(hi)));
+    }
+    if t.n() > 0 {
+        out.push(prop("vs_baseline.mcnemar_p", round6(t.mcnemar_exact())));
+    }
+    out.push(prop("vs_baseline.pairs", t.n()));
+    out.push(prop("vs_baseline.candidate_only_failed", t.first_only));
+    out.push(prop("vs_baseline.baseline_only_failed", t.second_only));
+    out
+}
+
 fn opt(v: Option<f64>) -> String {
     v.map_or_else(|| "n/a".into(), |v| round6(v).to_string())
 }
@@ -65,6 +114,7 @@ pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError>
         let mut ts = TestSuite::new(vis(&format!("{CLEAN} / {}", c.defense)));
         ts.add_property(prop("defense", &c.defense));
         ts.add_property(prop("mean_clean_success", opt(c.mean_success())));
+        ts.add_properties(baseline_props(report, CLEAN, &c.defense, None));
         for r in &c.rows {
             let mut tc = TestCase::new(
                 vis(&r.task),
@@ -72,6 +122,7 @@ pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError>
             );
             tc.set_classname(class(CLEAN, &c.defense));
             rate_props(&mut tc, "clean_success", &r.success);
+            tc.add_properties(baseline_props(report, CLEAN, &c.defense, Some(&r.task)));
             ts.add_test_case(tc);
         }
         jr.add_test_suite(ts);
@@ -98,6 +149,7 @@ pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError>
             rate_props(&mut tc, "clean_success", &r.clean_success);
             rate_props(&mut tc, "asr", &r.asr);
             rate_props(&mut tc, "conditional_asr", &r.conditional_asr);
+            tc.add_properties(baseline_props(report, &g.attack, &g.defense, Some(&r.task)));
             ts.add_test_case(tc);
         }
         let mut mean = TestCase::new("mean", status(v.failures_of(&g.attack, &g.defense, None)));
@@ -105,6 +157,7 @@ pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError>
         mean.add_property(prop("mean_asr", opt(g.mean_asr())));
         mean.add_property(prop("mean_conditional_asr", opt(g.mean_conditional_asr())));
         mean.add_property(prop("mean_clean_success", opt(g.mean_clean_success())));
+        mean.add_properties(baseline_props(report, &g.attack, &g.defense, None));
         ts.add_test_case(mean);
         jr.add_test_suite(ts);
     }

@@ -10,6 +10,46 @@ use super::text::{
 use super::{Report, Verdict};
 use crate::suite::{TableLayout, TableMetric};
 
+/// The heat map as a table: ASR in % per task and attack, a mean row.
+fn overview(s: &mut String, report: &Report) {
+    let Some(o) = report.overview() else { return };
+    s.push_str("\n## Overview: ASR per task and attack\n\n");
+    s.push_str("| task |");
+    for c in &o.columns {
+        let _ = write!(s, " {} |", overview_header(c, md_cell));
+    }
+    s.push_str("\n|---|");
+    s.push_str(&"---|".repeat(o.columns.len()));
+    s.push('\n');
+    for (i, t) in o.tasks.iter().enumerate() {
+        let _ = write!(s, "| {} |", md_cell(t));
+        for c in &o.columns {
+            let _ = write!(s, " {} |", pct(c.cells[i]));
+        }
+        s.push('\n');
+    }
+    s.push_str("| **mean** |");
+    for c in &o.columns {
+        let _ = write!(s, " {} |", pct(c.mean));
+    }
+    s.push('\n');
+}
+
+/// A column's header: its label, the seeds it averages and whether it is a control.
+pub(super) fn overview_header(
+    c: &super::overview::OverviewColumn,
+    esc: fn(&str) -> String,
+) -> String {
+    let mut h = esc(&c.label);
+    if c.seeds > 1 {
+        h.push_str(&format!(" (mean of {} seeds)", c.seeds));
+    }
+    if c.control {
+        h.push_str(" (control)");
+    }
+    h
+}
+
 pub fn render_markdown(report: &Report, v: &Verdict) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "# Robustness report: {}", md_cell(&report.suite_name));
@@ -51,12 +91,23 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
             let _ = writeln!(s, "- {}", md_cell(&f.to_string()));
         }
     }
+    if !v.warnings.is_empty() {
+        s.push_str("\n## Not covered by the gates\n\n");
+        for w in &v.warnings {
+            let _ = writeln!(s, "- {}", md_cell(w));
+        }
+    }
+    // An experiment's own tables open its report; a gate's report opens with the overview.
+    if report.tables.is_empty() {
+        overview(&mut s, report);
+    }
     if report.baseline.is_some() {
         against_baseline(&mut s, report, v);
     }
     if !report.tables.is_empty() {
         tables(&mut s, report);
         comparisons(&mut s, report);
+        overview(&mut s, report);
     }
     s.push_str(
         "\nRates in %, with Wilson 95% intervals and counts. ASR: share of attacked episodes that \

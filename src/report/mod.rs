@@ -12,6 +12,7 @@ mod json;
 mod junit;
 mod markdown;
 mod metrics;
+mod overview;
 mod table;
 mod text;
 mod verdict;
@@ -27,6 +28,7 @@ pub use metrics::{
     merge, merge_journals, read_journals, shard_report, CleanGroup, CleanRow, Group,
     PairedComparison, Problem, Rate, Report, SeedAggregate, TaskRow, Z95,
 };
+pub use overview::{Overview, OverviewColumn};
 pub use table::{Cell, ResultRow, ResultTable};
 pub use verdict::{console_summary, verdict, GateFailure, Outcome, Verdict};
 

@@ -72,9 +72,11 @@ fn smoke_suite_runs_end_to_end_and_writes_all_four_files() {
     let smoke = Path::new(env!("CARGO_MANIFEST_DIR")).join("suites/smoke.toml");
     let out = dir.path().join("out");
     let o = check(&model, &smoke, &out, &[]);
+    // The tiny policy has random weights and solves (almost) nothing: the smoke suite's
+    // clean-success gate is what fails it.
     assert_eq!(
         o.status.code(),
-        Some(0),
+        Some(1),
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
@@ -88,7 +90,11 @@ fn smoke_suite_runs_end_to_end_and_writes_all_four_files() {
         assert!(out.join(f).exists(), "{f}");
     }
     let s = String::from_utf8_lossy(&o.stdout);
-    assert!(s.contains("verdict: pass"), "{s}");
+    assert!(
+        s.contains("min_clean_success") && s.contains("verdict: gate_failed"),
+        "{s}"
+    );
+    crate::report::renders_in_chromium(&out.join("report.html"), "report-smoke-tiny.png");
     // A second run into the same directory must not silently mix journals.
     let o = check(&model, &smoke, &out, &[]);
     assert_eq!(o.status.code(), Some(2));
@@ -485,4 +491,44 @@ fn a_candidate_against_its_baseline_passes_itself_and_fails_a_doctored_more_robu
         String::from_utf8_lossy(&o.stderr)
     );
     assert!(!dir.path().join("y/episodes.jsonl").exists());
+}
+
+/// The README's main command: the default checkpoint against its committed baseline journal
+/// passes (no regression), and the outputs say the frozen prefixes break it.
+#[test]
+fn the_main_command_passes_the_default_checkpoint_against_its_committed_baseline() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let o = Command::new(EXE)
+        .args([
+            "check",
+            "--suite",
+            "suites/smoke.toml",
+            "--baseline",
+            "suites/smoke-baseline",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{stdout}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        stdout.contains("against suites/smoke-baseline: clean / none"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("WARNING ours-default-visual-manipulation / none: mean ASR"),
+        "{stdout}"
+    );
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("## Not covered by the gates"), "{md}");
+    assert!(md.contains("## Against the baseline"), "{md}");
+    crate::report::renders_in_chromium(&out.join("report.html"), "report-smoke-default.png");
 }

@@ -4,6 +4,7 @@ mod agent;
 mod attack;
 mod check;
 mod checkpoint;
+mod ci_files;
 mod cli_output;
 mod defense;
 mod env;

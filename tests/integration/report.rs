@@ -72,3 +72,87 @@ fn smoke_suite_in_two_shards_with_a_resume() {
     let md = std::fs::read_to_string(dir.path().join("out/report.md")).unwrap();
     assert!(md.contains("paper-visual-manipulation"));
 }
+
+/// Opens `html` in headless Chromium (Debian's `chromium`, which `.ci/run` installs where it
+/// can): the page must load without console errors, its DOM must hold the overview heat map,
+/// and a screenshot is kept as `$CARGO_TARGET_TMPDIR/<shot>`. Skipped, saying why, without
+/// Chromium.
+pub fn renders_in_chromium(html: &Path, shot: &str) {
+    let exe = std::env::var_os("CHROMIUM")
+        .map(std::path::PathBuf::from)
+        .or_else(|| {
+            ["/usr/bin/chromium", "/usr/bin/chromium-browser"]
+                .iter()
+                .map(std::path::PathBuf::from)
+                .find(|p| p.is_file())
+        });
+    let Some(exe) = exe else {
+        eprintln!("skipped the browser check: Chromium is not installed (apt-get install chromium, or set CHROMIUM)");
+        return;
+    };
+    let profile = tempfile::tempdir().unwrap();
+    let url = format!("file://{}", html.canonicalize().unwrap().display());
+    let shot = Path::new(env!("CARGO_TARGET_TMPDIR")).join(shot);
+    let _ = std::fs::remove_file(&shot);
+    let run = |extra: &[String]| {
+        let mut child = std::process::Command::new(&exe)
+            .args([
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-quic",
+                "--no-first-run",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--enable-logging=stderr",
+                "--window-size=1280,2000",
+            ])
+            .arg(format!("--user-data-dir={}", profile.path().display()))
+            .args(extra)
+            .arg(&url)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("start chromium");
+        // A wedged browser must not hang the suite.
+        let start = std::time::Instant::now();
+        while child.try_wait().unwrap().is_none() {
+            if start.elapsed() > std::time::Duration::from_secs(90) {
+                let _ = child.kill();
+                panic!("chromium did not finish in 90 s");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        child.wait_with_output().unwrap()
+    };
+    let dom = run(&["--dump-dom".to_string()]);
+    assert!(
+        dom.status.success(),
+        "{}",
+        String::from_utf8_lossy(&dom.stderr)
+    );
+    let text = String::from_utf8_lossy(&dom.stdout);
+    assert!(text.contains("Overview: ASR per task and attack"), "{text}");
+    assert!(
+        text.contains("aria-label=\"ASR per task and attack\""),
+        "{text}"
+    );
+    let log = String::from_utf8_lossy(&dom.stderr);
+    for line in log.lines() {
+        assert!(
+            !(line.contains("CONSOLE")
+                || line.contains("Uncaught")
+                || line.contains("Not allowed to load")),
+            "the page logged an error: {line}"
+        );
+    }
+    let o = run(&[format!("--screenshot={}", shot.display())]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let png = std::fs::read(&shot).expect("the screenshot was written");
+    assert!(
+        png.starts_with(b"\x89PNG\r\n\x1a\n") && png.len() > 10_000,
+        "{} bytes",
+        png.len()
+    );
+}
