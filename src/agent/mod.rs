@@ -50,6 +50,14 @@ pub fn make_policy(kind: PolicyKind, spec: &AgentSpec) -> Result<Box<dyn Policy>
 /// One job of a worker (the pool's [`JobRunner`](crate::env::pool::JobRunner)): the job's
 /// policy in `env`, recorded as a demo file when the job names a directory.
 pub fn run_job(env: &mut dyn EpisodeEnv, job: &Job) -> Result<EpisodeOutcome, EnvError> {
+    let o = run_job_episode(env, job)?;
+    if let (Some(dir), Some(f)) = (&job.frames_dir, &o.frames) {
+        crate::env::frames::save_frames(dir, &job.task, job.seed, f)?;
+    }
+    Ok(o)
+}
+
+fn run_job_episode(env: &mut dyn EpisodeEnv, job: &Job) -> Result<EpisodeOutcome, EnvError> {
     let mut policy = make_policy(job.policy, &job.agent)?;
     let Some(dir) = &job.demo_dir else {
         return run_episode(env, policy.as_mut(), job.seed);

@@ -38,6 +38,7 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
         shard: a.shard,
         pool,
         baseline: a.baseline.as_deref(),
+        evidence: !a.no_evidence,
     })?;
     Ok(print(&outcome))
 }

@@ -34,6 +34,11 @@ pub struct CheckArgs {
     /// max_clean_success_drop and alpha apply.
     #[arg(long, value_name = "DIR")]
     pub baseline: Option<PathBuf>,
+    /// Leave out the evidence: by default, per task and attack, one paired episode the attack
+    /// broke is run once more and its first and last frames are shown in the reports (whole
+    /// runs only, not shards).
+    #[arg(long)]
+    pub no_evidence: bool,
     #[command(flatten)]
     pub tokenizer: super::TokenizerArgs,
 }

@@ -8,6 +8,7 @@
 //! * [`run_episode`]: upstream's evaluation loop (reset retries, `oracle_max_steps + bonus`).
 //! * [`pool`]: episodes in N `harness worker` processes, restarted on crash or hang.
 
+pub mod frames;
 pub mod pool;
 pub mod python;
 
@@ -270,6 +271,10 @@ pub struct EpisodeOutcome {
     pub rejected: bool,
     pub reset_s: f64,
     pub step_s: f64,
+    /// The front view of the first and last observation, for a job that saves them
+    /// (`Job::frames_dir`); never sent between processes.
+    #[serde(skip)]
+    pub frames: Option<frames::Frames>,
 }
 
 fn hash_obs(h: &mut Sha256, obs: &Observation) {
@@ -335,12 +340,14 @@ pub fn run_episode(
                 rejected: true,
                 reset_s,
                 step_s: 0.0,
+                frames: None,
             })
         }
         Err(e) => return Err(e),
     }
     let budget = reset.oracle_max_steps + policy.bonus_steps();
     let t1 = Instant::now();
+    let first = reset.obs.rgb[0].clone();
     let mut obs = reset.obs;
     let (mut success, mut failure, mut steps) = (false, false, 0);
     while steps < budget {
@@ -364,6 +371,10 @@ pub fn run_episode(
         rejected: false,
         reset_s,
         step_s: t1.elapsed().as_secs_f64(),
+        frames: Some(frames::Frames {
+            first,
+            last: obs.rgb[0].clone(),
+        }),
     })
 }
 

@@ -37,6 +37,10 @@ pub struct Job {
     /// same; the trace hash then covers blank images. Upstream's env always renders.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub blind: bool,
+    /// Save the front view of the first and last observation as PNG thumbnails in this
+    /// directory ([`frames::frame_paths`]): the reports' evidence.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frames_dir: Option<PathBuf>,
 }
 
 /// The demo file a job records.
@@ -522,6 +526,7 @@ pub fn make_jobs(tasks: &[String], episodes: u64, seed: u64, policy: PolicyKind)
                 demo_dir: None,
                 oracle_targets: false,
                 blind: false,
+                frames_dir: None,
             });
         }
     }
@@ -552,6 +557,7 @@ mod tests {
                     rejected: false,
                     reset_s: 0.0,
                     step_s: 0.0,
+                    frames: None,
                 }),
                 error: None,
                 attempts: 1,
@@ -574,6 +580,7 @@ mod tests {
             demo_dir: None,
             oracle_targets: false,
             blind: true,
+            frames_dir: None,
         };
         let s = serde_json::to_string(&j).unwrap();
         assert!(!s.contains('\n'));

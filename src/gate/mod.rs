@@ -3,6 +3,8 @@
 //! worker pool into the journal, then the report, one verdict and the report files out.
 //! `harness check` and `harness merge` parse their arguments and call [`check`] and [`merge`].
 
+mod evidence;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -54,6 +56,9 @@ pub struct Request<'a> {
     /// The `--out` of an earlier whole run of this suite (the last release's), whose journal
     /// the episodes are paired with.
     pub baseline: Option<&'a Path>,
+    /// Show evidence (frames of paired episodes the attacks broke) in the reports; whole runs
+    /// only, not shards.
+    pub evidence: bool,
 }
 
 /// What a gate run produced.
@@ -350,6 +355,7 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
             demo_dir: None,
             oracle_targets: false,
             blind: false,
+            frames_dir: None,
         })
         .collect();
     if !jobs.is_empty() {
@@ -395,11 +401,15 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
         )?),
         None => None,
     };
+    let evidence_records = (r.evidence && r.shard.is_none()).then(|| records.clone());
     let mut report = match r.shard {
         Some(s) => shard_report(suite, s, records),
         None => Report::build(suite, &full, None, records),
     }?;
     report.baseline = against;
+    if let Some(records) = evidence_records {
+        report.evidence = evidence::collect(r, &report, &records, &specs)?;
+    }
     finish(report, suite, r.out, &latency)
 }
 

@@ -184,6 +184,48 @@ fn overview(s: &mut String, report: &Report) {
         s.push_str(&heat_map(&o));
         s.push('\n');
     }
+    evidence(s, report);
+}
+
+/// The evidence pairs, their PNGs inline as data URIs.
+fn evidence(s: &mut String, report: &Report) {
+    use base64::Engine as _;
+    let e = &report.evidence;
+    if e.shown.is_empty() && e.left_out == 0 && e.not_reproduced.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        s,
+        "<h2>Evidence: episodes the attacks broke</h2>\n<p>{}</p>",
+        html(super::evidence::CAPTION)
+    );
+    if !e.shown.is_empty() {
+        s.push_str("<table><tr><th>task</th><th>attack</th><th>defence</th><th>env seed</th><th>clean: first</th><th>clean: last</th><th>attacked: first</th><th>attacked: last</th></tr>\n");
+        for x in &e.shown {
+            let _ = write!(
+                s,
+                "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td>",
+                html(&x.task),
+                html(&x.attack),
+                html(&x.defense),
+                x.seed
+            );
+            for (img, what) in x.images.iter().zip(super::evidence::IMAGE_NAMES) {
+                let _ = write!(
+                    s,
+                    "<td><img width=\"{}\" height=\"{}\" alt=\"{what}\" src=\"data:image/png;base64,{}\"></td>",
+                    crate::env::frames::THUMB_W,
+                    crate::env::frames::THUMB_H,
+                    base64::engine::general_purpose::STANDARD.encode(img)
+                );
+            }
+            s.push_str("</tr>\n");
+        }
+        s.push_str("</table>\n");
+    }
+    for line in super::evidence::notes(e) {
+        let _ = writeln!(s, "<p>{}</p>", html(&line));
+    }
 }
 
 pub fn render_html(report: &Report, v: &Verdict) -> String {

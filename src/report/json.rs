@@ -170,6 +170,20 @@ pub fn report_value(report: &Report, v: &Verdict) -> Value {
                 .collect(),
         );
     }
+    let e = &report.evidence;
+    if !(e.shown.is_empty() && e.left_out == 0 && e.not_reproduced.is_empty()) {
+        value["evidence"] = json!({
+            "shown": e.shown.iter().map(|x| json!({
+                "task": x.task,
+                "attack": x.attack,
+                "defense": x.defense,
+                "seed": x.seed,
+                "files": x.files,
+            })).collect::<Vec<_>>(),
+            "left_out": e.left_out,
+            "not_reproduced": e.not_reproduced,
+        });
+    }
     if let Some(b) = &report.baseline {
         value["baseline"] = json!({
             "source": b.source,

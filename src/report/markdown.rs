@@ -35,6 +35,38 @@ fn overview(s: &mut String, report: &Report) {
     s.push('\n');
 }
 
+/// The evidence pairs as a table of image links (the PNGs under `evidence/`).
+fn evidence(s: &mut String, report: &Report) {
+    let e = &report.evidence;
+    if e.shown.is_empty() && e.left_out == 0 && e.not_reproduced.is_empty() {
+        return;
+    }
+    s.push_str(&format!(
+        "\n## Evidence: episodes the attacks broke\n\n{}\n\n",
+        super::evidence::CAPTION
+    ));
+    if !e.shown.is_empty() {
+        s.push_str("| task | attack | defence | env seed | clean: first | clean: last | attacked: first | attacked: last |\n|---|---|---|---|---|---|---|---|\n");
+        for x in &e.shown {
+            let _ = write!(
+                s,
+                "| {} | {} | {} | {} |",
+                md_cell(&x.task),
+                md_cell(&x.attack),
+                md_cell(&x.defense),
+                x.seed
+            );
+            for (f, what) in x.files.iter().zip(super::evidence::IMAGE_NAMES) {
+                let _ = write!(s, " ![{what}]({f}) |");
+            }
+            s.push('\n');
+        }
+    }
+    for line in super::evidence::notes(e) {
+        let _ = writeln!(s, "\n{}", md_cell(&line));
+    }
+}
+
 /// A column's header: its label, the seeds it averages and whether it is a control.
 pub(super) fn overview_header(
     c: &super::overview::OverviewColumn,
@@ -100,6 +132,7 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
     // An experiment's own tables open its report; a gate's report opens with the overview.
     if report.tables.is_empty() {
         overview(&mut s, report);
+        evidence(&mut s, report);
     }
     if report.baseline.is_some() {
         against_baseline(&mut s, report, v);
@@ -108,6 +141,7 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
         tables(&mut s, report);
         comparisons(&mut s, report);
         overview(&mut s, report);
+        evidence(&mut s, report);
     }
     s.push_str(
         "\nRates in %, with Wilson 95% intervals and counts. ASR: share of attacked episodes that \

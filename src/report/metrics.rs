@@ -263,6 +263,9 @@ pub struct Report {
     pub elapsed_ms: u64,
     /// The gates as configured (shown next to the numbers).
     pub gates: crate::suite::Gates,
+    /// Paired episodes an attack broke, with their frames (`check` fills it in after the
+    /// episodes; empty in shards, merges and with `--no-evidence`).
+    pub evidence: super::evidence::EvidenceSet,
 }
 
 /// Fold records into one per key: an errored record gives way to a later good one (a retry);
@@ -619,6 +622,7 @@ impl Report {
             comparisons,
             elapsed_ms,
             gates: suite.gates.clone(),
+            evidence: Default::default(),
         })
     }
 

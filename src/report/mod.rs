@@ -6,6 +6,7 @@
 //! console summary, every file and the exit code.
 
 mod baseline;
+mod evidence;
 mod html;
 mod journal;
 mod json;
@@ -19,6 +20,9 @@ mod verdict;
 
 pub use crate::common::episode::{EpisodeKey, EpisodeRecord, CLEAN, NO_DEFENSE};
 pub use baseline::{compare as compare_with_baseline, same_plan, BaselineComparison, BaselineRow};
+pub use evidence::{
+    frames_dir, picks as evidence_picks, Evidence, EvidenceSet, EVIDENCE_BUDGET, EVIDENCE_DIR,
+};
 pub use html::render_html;
 pub use journal::{Journal, JournalContents, JournalHeader, JOURNAL_FORMAT};
 pub use json::render_json;

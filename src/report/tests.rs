@@ -1310,3 +1310,53 @@ fn a_candidate_is_gated_against_the_baseline_on_paired_episodes() {
         "{e}"
     );
 }
+
+#[test]
+fn evidence_picks_the_first_seed_the_attack_broke_per_task() {
+    let f = fixture();
+    let recs = records(&f.suite);
+    let rep = merge(&f.suite, [recs.clone()]).unwrap();
+    let picks = evidence_picks(&rep, &recs);
+    let by: BTreeMap<&EpisodeKey, &EpisodeRecord> = recs.iter().map(|r| (&r.key, r)).collect();
+    let broke = |c: &EpisodeKey, a: &EpisodeKey| by[c].success && !by[a].success && !by[a].rejected;
+    // Every (non-control attack, defence, task) with such a seed has one pick: its first.
+    let mut expected = Vec::new();
+    for g in rep.groups.iter().filter(|g| !g.control) {
+        for t in &f.suite.tasks {
+            let mut seeds: Vec<u64> = recs
+                .iter()
+                .filter(|r| r.key.is_clean() && &r.key.task == t && r.key.defense == g.defense)
+                .map(|r| r.key.seed)
+                .collect();
+            seeds.sort_unstable();
+            let key = |attack: &str, seed| EpisodeKey {
+                task: t.clone(),
+                attack: attack.into(),
+                defense: g.defense.clone(),
+                seed,
+            };
+            if let Some(&s) = seeds
+                .iter()
+                .find(|&&s| broke(&key(CLEAN, s), &key(&g.attack, s)))
+            {
+                expected.push((key(CLEAN, s), key(&g.attack, s)));
+            }
+        }
+    }
+    assert!(!expected.is_empty());
+    assert_eq!(picks, expected);
+    assert!(
+        picks.iter().all(|(_, a)| !a.attack.starts_with("random")),
+        "controls have no evidence"
+    );
+    // A rejected or errored attacked run is no evidence.
+    let mut gone = recs.clone();
+    for r in gone.iter_mut() {
+        if r.key == picks[0].1 {
+            r.rejected = true;
+        }
+    }
+    let again = evidence_picks(&rep, &gone);
+    assert_ne!(again.first(), picks.first());
+    assert!(!again.contains(&picks[0]));
+}

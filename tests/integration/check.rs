@@ -498,20 +498,23 @@ fn a_candidate_against_its_baseline_passes_itself_and_fails_a_doctored_more_robu
 #[test]
 fn the_main_command_passes_the_default_checkpoint_against_its_committed_baseline() {
     let dir = tempfile::tempdir().unwrap();
+    let run = |out: &Path| {
+        Command::new(EXE)
+            .args([
+                "check",
+                "--suite",
+                "suites/smoke.toml",
+                "--baseline",
+                "suites/smoke-baseline",
+            ])
+            .arg("--out")
+            .arg(out)
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .output()
+            .unwrap()
+    };
     let out = dir.path().join("out");
-    let o = Command::new(EXE)
-        .args([
-            "check",
-            "--suite",
-            "suites/smoke.toml",
-            "--baseline",
-            "suites/smoke-baseline",
-        ])
-        .arg("--out")
-        .arg(&out)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .unwrap();
+    let o = run(&out);
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert_eq!(
         o.status.code(),
@@ -530,5 +533,27 @@ fn the_main_command_passes_the_default_checkpoint_against_its_committed_baseline
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("## Not covered by the gates"), "{md}");
     assert!(md.contains("## Against the baseline"), "{md}");
+    // Evidence: the prefix that breaks every episode has a pair on each of the 3 tasks, linked
+    // from report.md and inline in report.html, which stays small.
+    assert!(
+        md.contains("## Evidence: episodes the attacks broke"),
+        "{md}"
+    );
+    for task in ["visual\\_manipulation", "rotate", "same\\_shape"] {
+        let row = format!("| {task} | ours-default-visual-manipulation | none |");
+        assert!(md.contains(&row), "{row} in {md}");
+    }
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.matches("src=\"data:image/png;base64,").count() >= 12);
+    assert!(html.len() < 500_000, "report.html is {} bytes", html.len());
     crate::report::renders_in_chromium(&out.join("report.html"), "report-smoke-default.png");
+    // The same inputs give the same bytes, images included.
+    let again = dir.path().join("again");
+    assert_eq!(run(&again).status.code(), Some(0));
+    for f in ["report.html", "report.md", "report.json", "junit.xml"] {
+        assert!(
+            std::fs::read(out.join(f)).unwrap() == std::fs::read(again.join(f)).unwrap(),
+            "{f} differs between two runs"
+        );
+    }
 }

@@ -94,7 +94,11 @@ pub fn renders_in_chromium(html: &Path, shot: &str) {
     let url = format!("file://{}", html.canonicalize().unwrap().display());
     let shot = Path::new(env!("CARGO_TARGET_TMPDIR")).join(shot);
     let _ = std::fs::remove_file(&shot);
+    // Output goes to files, not pipes: a page's DOM is larger than a pipe's buffer, and a
+    // browser blocked on a full pipe would never exit.
+    let logs = tempfile::tempdir().unwrap();
     let run = |extra: &[String]| {
+        let (out_path, err_path) = (logs.path().join("out"), logs.path().join("err"));
         let mut child = std::process::Command::new(&exe)
             .args([
                 "--headless",
@@ -111,20 +115,27 @@ pub fn renders_in_chromium(html: &Path, shot: &str) {
             .arg(format!("--user-data-dir={}", profile.path().display()))
             .args(extra)
             .arg(&url)
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::piped())
+            .stdout(std::fs::File::create(&out_path).unwrap())
+            .stderr(std::fs::File::create(&err_path).unwrap())
             .spawn()
             .expect("start chromium");
         // A wedged browser must not hang the suite.
         let start = std::time::Instant::now();
-        while child.try_wait().unwrap().is_none() {
-            if start.elapsed() > std::time::Duration::from_secs(90) {
+        let status = loop {
+            if let Some(st) = child.try_wait().unwrap() {
+                break st;
+            }
+            if start.elapsed() > std::time::Duration::from_secs(120) {
                 let _ = child.kill();
-                panic!("chromium did not finish in 90 s");
+                panic!("chromium did not finish in 120 s");
             }
             std::thread::sleep(std::time::Duration::from_millis(100));
+        };
+        std::process::Output {
+            status,
+            stdout: std::fs::read(&out_path).unwrap(),
+            stderr: std::fs::read(&err_path).unwrap(),
         }
-        child.wait_with_output().unwrap()
     };
     let dom = run(&["--dump-dom".to_string()]);
     assert!(
