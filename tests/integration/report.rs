@@ -81,10 +81,15 @@ pub fn renders_in_chromium(html: &Path, shot: &str) {
     let exe = std::env::var_os("CHROMIUM")
         .map(std::path::PathBuf::from)
         .or_else(|| {
-            ["/usr/bin/chromium", "/usr/bin/chromium-browser"]
-                .iter()
-                .map(std::path::PathBuf::from)
-                .find(|p| p.is_file())
+            // Debian's package, then the names other distributions and CI images use.
+            [
+                "/usr/bin/chromium",
+                "/usr/bin/chromium-browser",
+                "/usr/bin/google-chrome",
+            ]
+            .iter()
+            .map(std::path::PathBuf::from)
+            .find(|p| p.is_file())
         });
     let Some(exe) = exe else {
         eprintln!("skipped the browser check: Chromium is not installed (apt-get install chromium, or set CHROMIUM)");
