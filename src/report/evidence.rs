@@ -11,7 +11,7 @@ use super::{EpisodeKey, EpisodeRecord, Report, CLEAN};
 pub const EVIDENCE_DIR: &str = "evidence";
 
 /// The most PNG bytes a report carries; pairs past it are counted, not shown.
-pub const EVIDENCE_BUDGET: usize = 300_000;
+pub const EVIDENCE_BUDGET: usize = 150_000;
 
 /// One pair of runs of one episode.
 #[derive(Debug, Clone, PartialEq)]
