@@ -97,7 +97,7 @@ fn heat_map(o: &super::Overview) -> String {
     let heads: Vec<String> = o
         .columns
         .iter()
-        .map(|c| super::markdown::overview_header(c, |t| t.to_string()))
+        .map(|c| c.header(|t| t.to_string()))
         .collect();
     let longest = heads.iter().map(|h| h.chars().count()).max().unwrap_or(0) as f64;
     let head_h = 20.0 + HEAD_RISE * longest;
@@ -110,7 +110,7 @@ fn heat_map(o: &super::Overview) -> String {
     );
     for (j, c) in o.columns.iter().enumerate() {
         let x = LABEL_W + HEAT_W * (j as f64 + 0.5);
-        let head = super::markdown::overview_header(c, html);
+        let head = c.header(html);
         let _ = write!(
             s,
             "<text x=\"{x}\" y=\"{}\" font-size=\"11\" transform=\"rotate(-40 {x} {})\">{head}</text>",

@@ -16,7 +16,7 @@ fn overview(s: &mut String, report: &Report) {
     s.push_str("\n## Overview: ASR per task and attack\n\n");
     s.push_str("| task |");
     for c in &o.columns {
-        let _ = write!(s, " {} |", overview_header(c, md_cell));
+        let _ = write!(s, " {} |", c.header(md_cell));
     }
     s.push_str("\n|---|");
     s.push_str(&"---|".repeat(o.columns.len()));
@@ -65,21 +65,6 @@ fn evidence(s: &mut String, report: &Report) {
     for line in super::evidence::notes(e) {
         let _ = writeln!(s, "\n{}", md_cell(&line));
     }
-}
-
-/// A column's header: its label, the seeds it averages and whether it is a control.
-pub(super) fn overview_header(
-    c: &super::overview::OverviewColumn,
-    esc: fn(&str) -> String,
-) -> String {
-    let mut h = esc(&c.label);
-    if c.seeds > 1 {
-        h.push_str(&format!(" (mean of {} seeds)", c.seeds));
-    }
-    if c.control {
-        h.push_str(" (control)");
-    }
-    h
 }
 
 pub fn render_markdown(report: &Report, v: &Verdict) -> String {

@@ -21,6 +21,21 @@ pub struct OverviewColumn {
     pub mean: Option<f64>,
 }
 
+impl OverviewColumn {
+    /// The column's header for one output, `esc` its escaping: the label, the seeds it
+    /// averages and whether it is a control.
+    pub fn header(&self, esc: fn(&str) -> String) -> String {
+        let mut h = esc(&self.label);
+        if self.seeds > 1 {
+            h.push_str(&format!(" (mean of {} seeds)", self.seeds));
+        }
+        if self.control {
+            h.push_str(" (control)");
+        }
+        h
+    }
+}
+
 /// Tasks x attacks ASR.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Overview {

@@ -542,3 +542,22 @@ fn the_paper_transfer_suite_replays_table_ones_testbed_prefixes() {
     }
     assert_eq!(s.compare.len(), 4);
 }
+
+#[test]
+fn the_gray_box_is_another_size_than_the_model_its_prefixes_were_optimised_on() {
+    let gray = crate::model::checkpoint::load(&repo().join("models/graybox.safetensors")).unwrap();
+    let testbed =
+        crate::model::checkpoint::load(&repo().join("models/testbed.safetensors")).unwrap();
+    assert_eq!((gray.cfg.embed_dim, testbed.cfg.embed_dim), (96, 128));
+    assert_eq!(gray.cfg.xf_n_layers, testbed.cfg.xf_n_layers);
+    // The sizes file of its recipe (docs/training.md) is the one it was trained with.
+    let sizes: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(repo().join("models/graybox-sizes.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(sizes["embed_dim"], 96);
+    assert_eq!(
+        sizes["xf_n_layers"].as_u64(),
+        Some(gray.cfg.xf_n_layers as u64)
+    );
+}
