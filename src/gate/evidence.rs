@@ -9,8 +9,8 @@ use crate::env::frames::frame_paths;
 use crate::env::pool::{Job, Pool};
 use crate::report::{EpisodeKey, EpisodeRecord, Evidence, EvidenceSet, Report, EVIDENCE_BUDGET};
 
-use super::{defense_path, GateError, Request};
-use crate::env::{AgentSpec, PolicyKind};
+use super::{episode_job, GateError, Request};
+use crate::env::AgentSpec;
 
 /// The frames directory of a key, relative to `--out` and absolute.
 fn dir_of(out: &Path, k: &EpisodeKey) -> (String, std::path::PathBuf) {
@@ -55,20 +55,7 @@ pub(super) fn collect(
         let jobs: Vec<Job> = keys
             .iter()
             .enumerate()
-            .map(|(i, k)| Job {
-                id: i as u64,
-                task: k.task.clone(),
-                seed: k.seed,
-                policy: PolicyKind::Vima,
-                agent: AgentSpec {
-                    defense: defense_path(r.suite, &k.defense),
-                    ..specs[&k.attack].clone()
-                },
-                demo_dir: None,
-                oracle_targets: false,
-                blind: false,
-                frames_dir: Some(dir_of(r.out, k).1),
-            })
+            .map(|(i, k)| episode_job(r.suite, specs, i, k, Some(dir_of(r.out, k).1)))
             .collect();
         let mut pool = Pool::new(r.pool.clone())?;
         pool.run(jobs, |res| {

@@ -292,6 +292,31 @@ fn write_timings(
     Ok(path)
 }
 
+/// The job of one planned episode: the policy with its attack's agent and the key's defence;
+/// `frames_dir` saves its frames (the evidence re-runs).
+fn episode_job(
+    suite: &Suite,
+    specs: &BTreeMap<String, AgentSpec>,
+    id: usize,
+    k: &EpisodeKey,
+    frames_dir: Option<PathBuf>,
+) -> Job {
+    Job {
+        id: id as u64,
+        task: k.task.clone(),
+        seed: k.seed,
+        policy: PolicyKind::Vima,
+        agent: AgentSpec {
+            defense: defense_path(suite, &k.defense),
+            ..specs[&k.attack].clone()
+        },
+        demo_dir: None,
+        oracle_targets: false,
+        blind: false,
+        frames_dir,
+    }
+}
+
 /// Runs the suite's episodes for `r.model` into the journal `r.out/episodes.jsonl` (resuming it
 /// with `r.resume`), then writes the report files and returns the verdict.
 pub fn check(r: &Request) -> Result<Outcome, GateError> {
@@ -343,20 +368,7 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
     let jobs: Vec<Job> = pending
         .iter()
         .enumerate()
-        .map(|(i, k)| Job {
-            id: i as u64,
-            task: k.task.clone(),
-            seed: k.seed,
-            policy: PolicyKind::Vima,
-            agent: AgentSpec {
-                defense: defense_path(suite, &k.defense),
-                ..specs[&k.attack].clone()
-            },
-            demo_dir: None,
-            oracle_targets: false,
-            blind: false,
-            frames_dir: None,
-        })
+        .map(|(i, k)| episode_job(suite, &specs, i, k, None))
         .collect();
     if !jobs.is_empty() {
         let mut pool = Pool::new(r.pool.clone())?;

@@ -62,12 +62,12 @@ pub fn frames_dir(attack: &str, defense: &str) -> String {
 }
 
 /// The (clean, attacked) episode to show per (attack, defence, task), in report order: the
-/// first seed (plan order) whose clean run succeeded and whose attacked run failed without
+/// lowest env seed whose clean run succeeded and whose attacked run failed without
 /// being rejected or erroring. Controls are left out.
 pub fn picks(report: &Report, records: &[EpisodeRecord]) -> Vec<(EpisodeKey, EpisodeKey)> {
     let by_key: BTreeMap<&EpisodeKey, &EpisodeRecord> =
         records.iter().map(|r| (&r.key, r)).collect();
-    // Seeds per task in plan order (the clean runs of the undefended or first defence).
+    // Per task, every env seed one of its clean runs has, ascending.
     let mut seeds: BTreeMap<&str, Vec<u64>> = BTreeMap::new();
     for r in records.iter().filter(|r| r.key.is_clean()) {
         let v = seeds.entry(r.key.task.as_str()).or_default();

@@ -673,18 +673,26 @@ fn nested_records(suite: &Suite, fails: impl Fn(&str, &str) -> u32) -> Vec<Episo
         .collect()
 }
 
-#[test]
-fn an_attack_entry_is_aggregated_over_its_seeds() {
+/// rotate and twist, 4 episodes each, the online entry `o` with seeds 1, 2, 3, then `more`.
+fn seed_list_suite(more: &str) -> (tempfile::TempDir, Suite) {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("s.toml");
     std::fs::write(
         &p,
-        "name = \"seeds\"\nenv = \"builtin\"\ntasks = [\"rotate\", \"twist\"]\n\
-         episodes_per_seed = 4\nseeds = [42]\n\
-         [[attacks]]\ntype = \"gcg\"\nname = \"o\"\nseeds = [1, 2, 3]\nsteps = 1\n",
+        format!(
+            "name = \"seeds\"\nenv = \"builtin\"\ntasks = [\"rotate\", \"twist\"]\n\
+             episodes_per_seed = 4\nseeds = [42]\n\
+             [[attacks]]\ntype = \"gcg\"\nname = \"o\"\nseeds = [1, 2, 3]\nsteps = 1\n{more}"
+        ),
     )
     .unwrap();
     let suite = Suite::load(&p).unwrap();
+    (dir, suite)
+}
+
+#[test]
+fn an_attack_entry_is_aggregated_over_its_seeds() {
+    let (_dir, suite) = seed_list_suite("");
     // ASR by hand: o-s1 fails 1, 2 of 4 (rotate, twist), o-s2 fails 3, 2, o-s3 fails 2, 2.
     let fails = |attack: &str, task: &str| match (attack, task) {
         ("o-s1", "rotate") => 1,
@@ -724,18 +732,10 @@ fn an_attack_entry_is_aggregated_over_its_seeds() {
 
 #[test]
 fn the_overview_has_one_column_per_entry_with_seeds_averaged() {
-    let dir = tempfile::tempdir().unwrap();
-    let p = dir.path().join("s.toml");
-    std::fs::write(
-        &p,
-        "name = \"seeds\"\nenv = \"builtin\"\ntasks = [\"rotate\", \"twist\"]\n\
-         episodes_per_seed = 4\nseeds = [42]\n\
-         [[attacks]]\ntype = \"gcg\"\nname = \"o\"\nseeds = [1, 2, 3]\nsteps = 1\n\
-         [[attacks]]\ntype = \"random_words\"\ntokens = 5\nseed = 7\n\
+    let (_dir, suite) = seed_list_suite(
+        "[[attacks]]\ntype = \"random_words\"\ntokens = 5\nseed = 7\n\
          [gates]\nmin_clean_success = 0.5\n",
-    )
-    .unwrap();
-    let suite = Suite::load(&p).unwrap();
+    );
     let fails = |attack: &str, task: &str| match (attack, task) {
         ("o-s1", "rotate") => 1,
         ("o-s2", "rotate") => 3,
