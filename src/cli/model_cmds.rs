@@ -61,7 +61,8 @@ pub struct Inspection {
 pub fn inspection(path: &std::path::Path, ov: &CfgOverrides) -> CliResult<Inspection> {
     let mut ck = checkpoint::load(path)?;
     ov.apply(&mut ck.cfg);
-    let p = VimaPolicy::load(&ck.weights, ck.cfg.clone(), &Device::Cpu)?;
+    let p =
+        VimaPolicy::load(&ck.weights, ck.cfg.clone(), &Device::Cpu).map_err(|e| e.in_file(path))?;
     let mut by_module = BTreeMap::new();
     for (k, t) in ck.weights.tensors() {
         if crate::model::weights::is_buffer_key(k) {

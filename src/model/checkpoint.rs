@@ -3,9 +3,9 @@
 
 use super::config::Cfg;
 use super::error::{ModelError, Result};
+use super::pickle::Pickle;
 use super::vima_policy::is_unused_key;
 use super::weights::Weights;
-use candle_core::pickle::{Object, PthTensors, Stack};
 use candle_core::{DType, Device, Tensor};
 use std::collections::{BTreeMap, HashMap};
 use std::io::Read;
@@ -67,7 +67,8 @@ pub fn model_or_default(flag: Option<&Path>) -> Result<PathBuf> {
 pub fn load_policy(path: &Path, ov: &CfgOverrides) -> Result<(super::VimaPolicy, Checkpoint)> {
     let mut ck = load(path)?;
     ov.apply(&mut ck.cfg);
-    let p = super::VimaPolicy::load(&ck.weights, ck.cfg.clone(), &Device::Cpu)?;
+    let p = super::VimaPolicy::load(&ck.weights, ck.cfg.clone(), &Device::Cpu)
+        .map_err(|e| e.in_file(path))?;
     Ok((p, ck))
 }
 
@@ -107,6 +108,7 @@ pub fn load(path: &Path) -> Result<Checkpoint> {
         Format::LightningCkpt => load_ckpt(path),
         Format::Safetensors => load_safetensors(path),
     }
+    .map_err(|e| e.in_file(path))
 }
 
 fn strip_prefix(k: &str) -> String {
@@ -137,24 +139,16 @@ fn normalise(key: &str, t: Tensor) -> Result<Tensor> {
     Ok(t)
 }
 
-fn pickle_int(o: &Object) -> Option<i64> {
-    match o {
-        Object::Int(i) => Some(*i as i64),
-        Object::Long(i) => Some(*i),
-        _ => None,
-    }
-}
-
-/// Read the top-level pickle of a zip checkpoint as data (no code runs: the pickle VM only
-/// builds objects, it never imports or calls).
-fn read_top_pickle(path: &Path) -> Result<Object> {
+/// Read a zip checkpoint's `data.pkl` as data (no code runs; see [`super::pickle`]): the parsed
+/// pickle and the archive's folder prefix (`NAME/` of `NAME/data.pkl`).
+fn read_top_pickle(
+    path: &Path,
+    zip: &mut zip::ZipArchive<std::io::BufReader<std::fs::File>>,
+) -> Result<(Pickle, String)> {
     let damaged = |reason: String| ModelError::Damaged {
         path: path.to_path_buf(),
         reason,
     };
-    let file = std::fs::File::open(path).map_err(io_err(path))?;
-    let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
-        .map_err(|e| damaged(format!("zip archive unreadable ({e})")))?;
     let mut data_pkl = None;
     for n in zip.file_names() {
         let n = n.map_err(|e| damaged(format!("zip entry name unreadable ({e})")))?;
@@ -167,39 +161,64 @@ fn read_top_pickle(path: &Path) -> Result<Object> {
         path: path.to_path_buf(),
         reason: "the zip holds no data.pkl".into(),
     })?;
-    let entry = zip
-        .by_name(&name)
-        .map_err(|e| damaged(format!("{name}: {e}")))?;
-    let mut r = std::io::BufReader::new(entry);
-    let mut stack = Stack::empty();
-    stack
-        .read_loop(&mut r)
-        .map_err(|e| damaged(format!("{name}: {e}")))?;
-    stack
-        .finalize()
-        .map_err(|e| damaged(format!("{name}: {e}")))
+    let bytes = read_entry(path, zip, &name, super::pickle::MAX_PICKLE_BYTES)?;
+    let pk = Pickle::parse(&bytes).map_err(|e| damaged(format!("{name}: {e}")))?;
+    let prefix = name.strip_suffix("data.pkl").unwrap_or("").to_string();
+    Ok((pk, prefix))
 }
 
-fn parse_cfg(obj: &Object, path: &Path) -> Result<Cfg> {
+/// The bytes of one zip entry, refusing entries longer than `max` (declared or actual: a
+/// compressed entry may lie about its size).
+fn read_entry(
+    path: &Path,
+    zip: &mut zip::ZipArchive<std::io::BufReader<std::fs::File>>,
+    name: &str,
+    max: usize,
+) -> Result<Vec<u8>> {
+    let damaged = |reason: String| ModelError::Damaged {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let entry = zip
+        .by_name(name)
+        .map_err(|e| damaged(format!("{name}: {e}")))?;
+    let declared = entry.size();
+    if declared > max as u64 {
+        return Err(damaged(format!(
+            "{name}: {declared} bytes, more than the {max} expected"
+        )));
+    }
+    let mut bytes = Vec::with_capacity(declared as usize);
+    entry
+        .take(max as u64 + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| damaged(format!("{name}: {e}")))?;
+    if bytes.len() > max {
+        return Err(damaged(format!(
+            "{name}: more than the {max} bytes expected"
+        )));
+    }
+    Ok(bytes)
+}
+
+fn parse_cfg(pk: &Pickle, path: &Path) -> Result<Cfg> {
     let bad = |reason: String| ModelError::NotACheckpoint {
         path: path.to_path_buf(),
         reason,
     };
-    let Object::Dict(top) = obj else {
+    if pk.dict_items(pk.root).is_none() {
         return Err(bad("the pickle is not a dict".into()));
-    };
-    let cfg = top
-        .iter()
-        .find(|(k, _)| *k == Object::Unicode("cfg".into()))
-        .map(|(_, v)| v)
+    }
+    let cfg = pk
+        .dict_get(pk.root, "cfg")
         .ok_or_else(|| bad("no `cfg` entry".into()))?;
-    let Object::Dict(items) = cfg else {
-        return Err(bad("`cfg` is not a dict".into()));
-    };
+    let items = pk
+        .dict_items(cfg)
+        .ok_or_else(|| bad("`cfg` is not a dict".into()))?;
     let mut map = serde_json::Map::new();
-    for (k, v) in items {
-        if let (Object::Unicode(k), Some(i)) = (k, pickle_int(v)) {
-            map.insert(k.clone(), serde_json::Value::from(i));
+    for &(k, v) in items {
+        if let (Some(k), Some(i)) = (pk.str(k), pk.int(v)) {
+            map.insert(k.to_string(), serde_json::Value::from(i));
         }
     }
     cfg_from_json(serde_json::Value::Object(map), path)
@@ -222,15 +241,212 @@ fn cfg_from_json(v: serde_json::Value, path: &Path) -> Result<Cfg> {
     })
 }
 
+/// A tensor as the pickle describes it: `torch._utils._rebuild_tensor_v2(storage, offset,
+/// size, stride, ...)` on a persistent `('storage', torch.XStorage, key, location, numel)`.
+struct TensorRef {
+    storage_key: String,
+    /// torch's storage class name (`FloatStorage`).
+    storage: String,
+    numel: usize,
+    offset: usize,
+    size: Vec<usize>,
+    stride: Vec<usize>,
+}
+
+fn tensor_ref(pk: &Pickle, mut id: super::pickle::Id) -> std::result::Result<TensorRef, String> {
+    // `_rebuild_parameter(tensor, requires_grad, hooks)` wraps a tensor once.
+    if let Some((f, args)) = pk.call(id) {
+        if f == "torch._utils._rebuild_parameter" {
+            id = *args.first().ok_or("an empty _rebuild_parameter call")?;
+        }
+    }
+    let (f, args) = pk.call(id).ok_or("not a tensor")?;
+    if f != "torch._utils._rebuild_tensor_v2" && f != "torch._utils._rebuild_tensor" {
+        return Err(format!("built by {f}, not by torch's tensor rebuild"));
+    }
+    let [storage, offset, size, stride, ..] = args else {
+        return Err(format!(
+            "{f} with {} arguments, expected at least 4",
+            args.len()
+        ));
+    };
+    let super::pickle::Value::PersId(pid) = pk.get(*storage) else {
+        return Err("its storage is not a persistent reference".into());
+    };
+    let parts = pk
+        .tuple(*pid)
+        .ok_or("its storage reference is not a tuple")?;
+    let [tag, class, key, _location, numel, ..] = parts else {
+        return Err(format!(
+            "a storage reference of {} fields, expected 5",
+            parts.len()
+        ));
+    };
+    if pk.str(*tag) != Some("storage") {
+        return Err("a persistent reference that is not a storage".into());
+    }
+    let (module, storage) = pk
+        .global(*class)
+        .ok_or("a storage type that is not a class")?;
+    if module != "torch" {
+        return Err(format!("storage type {module}.{storage}"));
+    }
+    let nonneg = |id, what: &str| -> std::result::Result<usize, String> {
+        pk.int(id)
+            .and_then(|i| usize::try_from(i).ok())
+            .ok_or_else(|| format!("{what} is not a non-negative integer"))
+    };
+    let dims = |id, what: &str| -> std::result::Result<Vec<usize>, String> {
+        pk.int_tuple(id)
+            .ok_or_else(|| format!("{what} is not a tuple of integers"))?
+            .into_iter()
+            .map(|i| usize::try_from(i).map_err(|_| format!("{what} has a negative entry")))
+            .collect()
+    };
+    let r = TensorRef {
+        storage_key: pk
+            .str(*key)
+            .ok_or("a storage key that is not a string")?
+            .to_string(),
+        storage: storage.to_string(),
+        numel: nonneg(*numel, "the storage size")?,
+        offset: nonneg(*offset, "the storage offset")?,
+        size: dims(*size, "the size")?,
+        stride: dims(*stride, "the stride")?,
+    };
+    if r.size.len() != r.stride.len() {
+        return Err(format!(
+            "size {:?} and stride {:?} of different ranks",
+            r.size, r.stride
+        ));
+    }
+    Ok(r)
+}
+
+/// The element type of a torch storage class: candle's dtype, the stored element's bytes.
+fn storage_dtype(class: &str) -> Option<(DType, usize)> {
+    Some(match class {
+        "FloatStorage" => (DType::F32, 4),
+        "HalfStorage" => (DType::F16, 2),
+        "BFloat16Storage" => (DType::BF16, 2),
+        "DoubleStorage" => (DType::F64, 8),
+        "LongStorage" => (DType::I64, 8),
+        "ByteStorage" | "BoolStorage" => (DType::U8, 1),
+        _ => return None,
+    })
+}
+
+/// Build the tensor `r` describes from its storage's bytes, gathering strided views.
+fn tensor_from_storage(r: &TensorRef, bytes: &[u8]) -> std::result::Result<Tensor, String> {
+    let (dtype, el) = storage_dtype(&r.storage).ok_or("unsupported storage type")?;
+    let have = bytes.len() / el;
+    if bytes.len() % el != 0 || have < r.numel {
+        return Err(format!(
+            "its storage has {} bytes, fewer than {} {}-byte elements",
+            bytes.len(),
+            r.numel,
+            el
+        ));
+    }
+    let count = r
+        .size
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or("a size whose product overflows")?;
+    let mut out = Vec::with_capacity(count.saturating_mul(el).min(bytes.len()));
+    if count > 0 {
+        // The largest element index the view touches must lie inside the storage.
+        let last = r
+            .size
+            .iter()
+            .zip(&r.stride)
+            .try_fold(r.offset, |a, (&d, &s)| {
+                (d - 1).checked_mul(s).and_then(|x| a.checked_add(x))
+            })
+            .ok_or("a view whose extent overflows")?;
+        if last >= r.numel {
+            return Err(format!(
+                "a view reaching element {last} of a storage of {}",
+                r.numel
+            ));
+        }
+        let contiguous = {
+            let mut want = 1usize;
+            let mut ok = true;
+            for (&d, &s) in r.size.iter().zip(&r.stride).rev() {
+                if d != 1 && s != want {
+                    ok = false;
+                }
+                want = want.saturating_mul(d);
+            }
+            ok
+        };
+        if contiguous {
+            out.extend_from_slice(&bytes[r.offset * el..(r.offset + count) * el]);
+        } else {
+            let mut idx = vec![0usize; r.size.len()];
+            for _ in 0..count {
+                let at = r.offset + idx.iter().zip(&r.stride).map(|(i, s)| i * s).sum::<usize>();
+                out.extend_from_slice(&bytes[at * el..(at + 1) * el]);
+                for d in (0..idx.len()).rev() {
+                    idx[d] += 1;
+                    if idx[d] < r.size[d] {
+                        break;
+                    }
+                    idx[d] = 0;
+                }
+            }
+        }
+    }
+    Tensor::from_raw_buffer(&out, dtype, &r.size, &Device::Cpu).map_err(|e| e.to_string())
+}
+
 fn load_ckpt(path: &Path) -> Result<Checkpoint> {
-    let top = read_top_pickle(path)?;
-    let cfg = parse_cfg(&top, path)?;
     let damaged = |reason: String| ModelError::Damaged {
         path: path.to_path_buf(),
         reason,
     };
-    let pth = PthTensors::new(path, Some("state_dict")).map_err(|e| damaged(e.to_string()))?;
-    if pth.tensor_infos().is_empty() {
+    let file = std::fs::File::open(path).map_err(io_err(path))?;
+    let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
+        .map_err(|e| damaged(format!("zip archive unreadable ({e})")))?;
+    let (pk, prefix) = read_top_pickle(path, &mut zip)?;
+    let cfg = parse_cfg(&pk, path)?;
+    if let Ok(order) = read_entry(path, &mut zip, &format!("{prefix}byteorder"), 16) {
+        if order.trim_ascii() != b"little" {
+            return Err(ModelError::NotACheckpoint {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "stored {} endian; only little-endian checkpoints are read",
+                    String::from_utf8_lossy(&order)
+                ),
+            });
+        }
+    }
+    let sd = pk
+        .dict_get(pk.root, "state_dict")
+        .ok_or_else(|| ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: "no `state_dict` entry".into(),
+        })?;
+    let items = pk
+        .dict_items(sd)
+        .ok_or_else(|| ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: "`state_dict` is not a dict".into(),
+        })?;
+    let mut refs = BTreeMap::new();
+    for &(k, v) in items {
+        let name = pk.str(k).ok_or_else(|| ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: "`state_dict` has a key that is not a string".into(),
+        })?;
+        let r = tensor_ref(&pk, v).map_err(|e| ModelError::NotACheckpoint {
+            path: path.to_path_buf(),
+            reason: format!("`state_dict` entry `{name}`: {e}"),
+        })?;
+        refs.insert(name.to_string(), r);
+    }
+    if refs.is_empty() {
         return Err(ModelError::NotACheckpoint {
             path: path.to_path_buf(),
             reason: "`state_dict` holds no tensors".into(),
@@ -238,20 +454,26 @@ fn load_ckpt(path: &Path) -> Result<Checkpoint> {
     }
     let mut tensors = BTreeMap::new();
     let mut stored_dtypes = BTreeMap::new();
-    let mut names: Vec<&String> = pth.tensor_infos().keys().collect();
-    names.sort();
-    for name in names {
+    for (name, r) in &refs {
         let key = strip_prefix(name);
         if is_unused_key(&key) {
             continue; // the tied T5 token table is never read; skip 2 x 98 MB for t5-base
         }
-        if let Some(ti) = pth.tensor_infos().get(name) {
-            *stored_dtypes.entry(format!("{:?}", ti.dtype)).or_insert(0) += 1;
-        }
-        let t = pth
-            .get(name)
-            .map_err(|e| damaged(format!("tensor `{name}`: {e}")))?
-            .ok_or_else(|| ModelError::MissingKey(name.clone()))?;
+        let Some((dtype, el)) = storage_dtype(&r.storage) else {
+            return Err(ModelError::UnsupportedDtype {
+                key: key.clone(),
+                dtype: format!("torch.{}", r.storage),
+            });
+        };
+        *stored_dtypes.entry(format!("{dtype:?}")).or_insert(0) += 1;
+        let entry = format!("{prefix}data/{}", r.storage_key);
+        let max = r
+            .numel
+            .checked_mul(el)
+            .ok_or_else(|| damaged(format!("tensor `{name}`: a storage size that overflows")))?;
+        let bytes = read_entry(path, &mut zip, &entry, max)?;
+        let t =
+            tensor_from_storage(r, &bytes).map_err(|e| damaged(format!("tensor `{name}`: {e}")))?;
         tensors.insert(key.clone(), normalise(&key, t)?);
     }
     Ok(Checkpoint {

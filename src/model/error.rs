@@ -34,6 +34,35 @@ pub enum ModelError {
     Input(String),
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    /// One of the errors above that does not say which file it is about, tagged with it.
+    #[error("{path}: {source}")]
+    InFile {
+        path: PathBuf,
+        #[source]
+        source: Box<ModelError>,
+    },
+}
+
+impl ModelError {
+    /// The error itself, without the file [`ModelError::InFile`] added.
+    pub fn inner(&self) -> &ModelError {
+        match self {
+            Self::InFile { source, .. } => source,
+            other => other,
+        }
+    }
+
+    /// Name the checkpoint file in an error that does not name one already.
+    pub fn in_file(self, path: &std::path::Path) -> Self {
+        match self {
+            Self::Io { .. } | Self::NotACheckpoint { .. } | Self::Damaged { .. } => self,
+            Self::InFile { .. } => self,
+            other => Self::InFile {
+                path: path.to_path_buf(),
+                source: Box::new(other),
+            },
+        }
+    }
 }
 
 pub type Result<T> = std::result::Result<T, ModelError>;

@@ -9,6 +9,7 @@ pub mod error;
 mod gradcheck;
 pub mod nn;
 pub mod obj_encoder;
+pub mod pickle;
 pub mod random;
 pub mod t5_prompt_encoder;
 pub mod vima_policy;

@@ -128,7 +128,10 @@ fn each_state_dict_damage_names_the_key() {
     let e = damaged(|t| {
         t.remove(k);
     });
-    assert!(matches!(&e, ModelError::MissingKey(m) if m == k), "{e}");
+    assert!(
+        matches!(e.inner(), ModelError::MissingKey(m) if m == k),
+        "{e}"
+    );
     assert!(e.to_string().contains(k));
 
     let e = damaged(|t| {
@@ -150,7 +153,7 @@ fn each_state_dict_damage_names_the_key() {
         );
     });
     assert!(
-        matches!(&e, ModelError::WrongShape { key, found, .. } if key == k && found == &[256, 257]),
+        matches!(e.inner(), ModelError::WrongShape { key, found, .. } if key == k && found == &[256, 257]),
         "{e}"
     );
 
@@ -250,7 +253,7 @@ fn non_finite_values_and_missing_cfg_are_errors() {
     });
     let e = checkpoint::load(&nan).err().unwrap();
     assert!(
-        matches!(&e, ModelError::NonFinite { key, count: 2 } if key == k),
+        matches!(e.inner(), ModelError::NonFinite { key, count: 2 } if key == k),
         "{e}"
     );
 
@@ -295,7 +298,7 @@ fn unsupported_dtype_is_an_error() {
     safetensors::serialize_to_file(views, Some(meta), &p).unwrap();
     let e = checkpoint::load(&p).err().unwrap();
     assert!(
-        matches!(&e, ModelError::UnsupportedDtype { key, .. } if key == "end_effector_encoder.weight"),
+        matches!(e.inner(), ModelError::UnsupportedDtype { key, .. } if key == "end_effector_encoder.weight"),
         "{e}"
     );
 }

@@ -9,6 +9,7 @@ mod cli_output;
 mod defense;
 mod env;
 mod golden;
+mod hostile;
 mod layers;
 mod prompt;
 mod report;
