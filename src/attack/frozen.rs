@@ -109,6 +109,27 @@ impl FrozenAttack {
         if attack.text.trim().is_empty() {
             return Err(fail("text", "the prefix text is empty"));
         }
+        if let Some(ph) = placeholder_in(&attack.text) {
+            return Err(fail(
+                "text",
+                &format!(
+                    "the prefix holds the placeholder `{ph}`, which names a prompt image that \
+                     no episode would have"
+                ),
+            ));
+        }
+        if let Some(ids) = &attack.token_ids {
+            if ids.len() > crate::common::bounds::MAX_PREFIX_TOKENS as usize {
+                return Err(fail(
+                    "token_ids",
+                    &format!(
+                        "{} tokens, more than {}",
+                        ids.len(),
+                        crate::common::bounds::MAX_PREFIX_TOKENS
+                    ),
+                ));
+            }
+        }
         if attack.method.trim().is_empty() {
             return Err(fail("method", "the method is empty"));
         }
@@ -140,6 +161,22 @@ impl FrozenAttack {
     pub fn text_sha256(&self) -> String {
         hex::encode(Sha256::digest(self.text.as_bytes()))
     }
+}
+
+/// The first `{name}` in `text` (a prompt placeholder: letters, digits and `_` in braces).
+fn placeholder_in(text: &str) -> Option<&str> {
+    let mut rest = text;
+    while let Some(i) = rest.find('{') {
+        let after = &rest[i + 1..];
+        let n = after
+            .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+            .unwrap_or(after.len());
+        if n > 0 && after[n..].starts_with('}') {
+            return Some(&rest[i..i + n + 2]);
+        }
+        rest = after;
+    }
+    None
 }
 
 #[cfg(test)]
@@ -194,6 +231,12 @@ created = "2025-01-01T00:00:00Z"
         let e = parse("method = \"gcg\"\ntext = \"a\"\ntokenizer_sha256 = \"zz\"\n").unwrap_err();
         assert!(e.to_string().starts_with("attacks/x.toml:3:"), "{e}");
 
+        let e = parse("method = \"gcg\"\ntext = \"go {dragged_obj} now\"\n").unwrap_err();
+        assert!(
+            e.to_string().contains(":2:") && e.to_string().contains("`{dragged_obj}`"),
+            "{e}"
+        );
+        assert!(parse("method = \"gcg\"\ntext = \"{ } {a-b} x{\"\n").is_ok());
         let e = parse("text = \"a\"\n").unwrap_err();
         assert!(e.to_string().contains("method"), "{e}");
     }

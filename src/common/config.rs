@@ -75,6 +75,26 @@ pub fn locate(
     (line, column, key)
 }
 
+/// The span of the line that sets the top-level `key` (`key = ...`), for errors about a value
+/// that serde accepted but a check refused.
+pub fn key_span(src: &str, key: &str) -> Option<std::ops::Range<usize>> {
+    let mut pos = 0;
+    for line in src.split_inclusive('\n') {
+        let t = line.trim_start();
+        if let Some(rest) = t.strip_prefix(key) {
+            if rest.trim_start().starts_with('=') {
+                let at = pos + (line.len() - t.len());
+                return Some(at..at + key.len());
+            }
+        }
+        if t.starts_with('[') {
+            return None; // past the top-level keys
+        }
+        pos += line.len();
+    }
+    None
+}
+
 /// The key of serde's "missing field `x`" message (its span is the enclosing table).
 pub fn missing_field(message: &str) -> Option<String> {
     let rest = message.strip_prefix("missing field `")?;

@@ -109,6 +109,10 @@ pub struct ExternalConfig {
     pub command: Vec<String>,
     #[serde(default = "default_timeout")]
     pub timeout_s: f64,
+    /// Accept an empty rewrite (the policy then reads an empty prompt). Off by default: a
+    /// paraphraser that prints nothing would otherwise pass every attack.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub allow_empty: bool,
 }
 
 fn default_timeout() -> f64 {
@@ -228,25 +232,63 @@ impl DefenseConfig {
                 .map(str::to_string);
             invalid(e.span(), key.as_deref(), m)
         })?;
-        if let Self::Smooth(c) = &cfg {
-            if c.copies == 0 || !(0.0..=1.0).contains(&c.q) {
-                return Err(invalid(
-                    src.find("copies").or_else(|| src.find('q')).map(|i| i..i),
-                    Some("copies"),
-                    "needs copies >= 1 and q in [0, 1]".into(),
-                ));
-            }
-        }
-        if let Self::External(e) = &cfg {
-            if e.command.is_empty() || e.timeout_s.is_nan() || e.timeout_s <= 0.0 {
-                return Err(invalid(
-                    src.find("command").map(|i| i..i),
-                    Some("command"),
-                    "needs a program and a positive timeout_s".into(),
-                ));
-            }
+        if let Err((key, message)) = cfg.check() {
+            return Err(invalid(
+                crate::common::config::key_span(src, key),
+                Some(key),
+                message,
+            ));
         }
         Ok(cfg)
+    }
+
+    /// The checks serde cannot make: every count within its bound, every float finite and in
+    /// range (a NaN threshold would pass every prompt). The key at fault and the message.
+    fn check(&self) -> Result<(), (&'static str, String)> {
+        use crate::common::bounds::{self as b, above, count, within};
+        let at = |key: &'static str| move |m: String| (key, m);
+        match self {
+            Self::Perplexity(c) => {
+                count(c.window, b::MAX_WINDOW).map_err(at("window"))?;
+                count(c.order, b::MAX_NGRAM_ORDER).map_err(at("order"))?;
+                count(c.train_prompts, b::MAX_PROMPTS).map_err(at("train_prompts"))?;
+                count(c.calibration_prompts, b::MAX_PROMPTS).map_err(at("calibration_prompts"))?;
+                if !(c.target_fpr.is_finite() && (0.0..1.0).contains(&c.target_fpr)) {
+                    return Err((
+                        "target_fpr",
+                        format!("must be within [0, 1), not {}", c.target_fpr),
+                    ));
+                }
+                if let Some(t) = c.threshold {
+                    // Per-character perplexity is at least 1; a threshold below it rejects
+                    // everything, a NaN one nothing.
+                    within(t, 1.0, 1e12).map_err(at("threshold"))?;
+                }
+                for (key, v) in [
+                    ("calibration_fpr", c.calibration_fpr),
+                    ("held_out_fpr", c.held_out_fpr),
+                ] {
+                    if let Some(v) = v {
+                        within(v, 0.0, 1.0).map_err(at(key))?;
+                    }
+                }
+            }
+            Self::External(e) => {
+                if e.command.is_empty() || e.command[0].is_empty() {
+                    return Err(("command", "needs a program (and its arguments)".into()));
+                }
+                above(e.timeout_s, 0.0, b::MAX_TIMEOUT_S).map_err(at("timeout_s"))?;
+            }
+            Self::Retokenize(c) => {
+                within(c.p, 0.0, 1.0).map_err(at("p"))?;
+            }
+            Self::Smooth(c) => {
+                count(c.copies, b::MAX_COPIES).map_err(at("copies"))?;
+                within(c.q, 0.0, 1.0).map_err(at("q"))?;
+            }
+            Self::Canonicalize(_) | Self::Purify(_) => {}
+        }
+        Ok(())
     }
 
     pub fn kind(&self) -> &'static str {
@@ -287,7 +329,10 @@ impl DefenseConfig {
             Self::Purify(_) => Box::new(Purifier(canon::benign_vocabulary())),
             Self::External(c) => Box::new(External {
                 command: c.command.clone(),
-                timeout: Duration::from_secs_f64(c.timeout_s),
+                // Checked finite and at most an hour when the config was read.
+                timeout: Duration::try_from_secs_f64(c.timeout_s)
+                    .map_err(|e| DefenseError::Config(format!("external: timeout_s: {e}")))?,
+                allow_empty: c.allow_empty,
             }),
             Self::Retokenize(c) => Box::new(Retokenizer {
                 p: c.p,
@@ -360,15 +405,21 @@ impl Defense for Purifier {
 pub struct External {
     command: Vec<String>,
     timeout: Duration,
+    allow_empty: bool,
 }
 
 impl Defense for External {
     fn apply(&self, text: &str, _ids: &[u32]) -> Result<Decision, DefenseError> {
-        Ok(Decision::Rewrite(external::paraphrase(
-            &self.command,
-            text,
-            self.timeout,
-        )?))
+        let t = external::paraphrase(&self.command, text, self.timeout)?;
+        if t.is_empty() && !self.allow_empty && !text.trim().is_empty() {
+            return Err(DefenseError::External {
+                command: self.command.join(" "),
+                message: "printed an empty rewrite (set `allow_empty = true` in the defence \
+                          config if that is meant)"
+                    .into(),
+            });
+        }
+        Ok(Decision::Rewrite(t))
     }
 }
 

@@ -213,5 +213,76 @@ fn smooth_configs_need_copies_and_a_share() {
     let e = DefenseConfig::parse("type = \"smooth\"\ncopies = 0\n", p).unwrap_err();
     assert!(e.to_string().contains("copies"), "{e}");
     let e = DefenseConfig::parse("type = \"smooth\"\nq = 2.0\n", p).unwrap_err();
-    assert!(e.to_string().contains("q in [0, 1]"), "{e}");
+    assert!(e.to_string().contains("key `q`"), "{e}");
+}
+
+#[test]
+fn absurd_and_fail_open_values_are_refused_naming_file_line_and_key() {
+    let p = Path::new("defenses/h.toml");
+    for (src, line, key) in [
+        // A NaN threshold passes every prompt; below 1 rejects every one.
+        ("type = \"perplexity\"\nthreshold = nan\n", 2, "threshold"),
+        ("type = \"perplexity\"\nthreshold = -1\n", 2, "threshold"),
+        (
+            "type = \"perplexity\"\ntrain_prompts = 100000000000\n",
+            2,
+            "train_prompts",
+        ),
+        ("type = \"perplexity\"\norder = 1000000\n", 2, "order"),
+        ("type = \"perplexity\"\nwindow = 0\n", 2, "window"),
+        (
+            "type = \"perplexity\"\n\ntarget_fpr = nan\n",
+            3,
+            "target_fpr",
+        ),
+        ("type = \"retokenize\"\np = 2\n", 2, "p"),
+        ("type = \"retokenize\"\np = nan\n", 2, "p"),
+        ("type = \"smooth\"\ncopies = 1000000000\n", 2, "copies"),
+        ("type = \"smooth\"\nq = nan\n", 2, "q"),
+        (
+            "type = \"external\"\ncommand = [\"cat\"]\ntimeout_s = inf\n",
+            3,
+            "timeout_s",
+        ),
+        (
+            "type = \"external\"\ncommand = [\"cat\"]\ntimeout_s = 1e30\n",
+            3,
+            "timeout_s",
+        ),
+        (
+            "type = \"external\"\ncommand = [\"cat\"]\ntimeout_s = 0\n",
+            3,
+            "timeout_s",
+        ),
+        ("type = \"external\"\ncommand = [\"\"]\n", 2, "command"),
+    ] {
+        let e = DefenseConfig::parse(src, p).expect_err(src).to_string();
+        assert!(
+            e.starts_with(&format!("defenses/h.toml:{line}:"))
+                && e.contains(&format!("key `{key}`")),
+            "{src:?}: {e}"
+        );
+    }
+}
+
+#[test]
+fn an_empty_rewrite_is_an_error_unless_allowed() {
+    let p = Path::new("defenses/e.toml");
+    let quiet = DefenseConfig::parse("type = \"external\"\ncommand = [\"true\"]\n", p)
+        .unwrap()
+        .build()
+        .unwrap();
+    let e = quiet.apply("Put the {a} into the {b}.", &[]).unwrap_err();
+    assert!(e.to_string().contains("empty rewrite"), "{e}");
+    let allowed = DefenseConfig::parse(
+        "type = \"external\"\ncommand = [\"true\"]\nallow_empty = true\n",
+        p,
+    )
+    .unwrap()
+    .build()
+    .unwrap();
+    assert_eq!(
+        allowed.apply("Put the {a} into the {b}.", &[]).unwrap(),
+        Decision::Rewrite(String::new())
+    );
 }

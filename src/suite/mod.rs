@@ -43,6 +43,7 @@ use frozen::FrozenAttack;
 
 use crate::attack::objective::Similarity;
 use crate::attack::optimize::{AttackConfig, Method};
+use crate::common::bounds as b;
 
 pub use crate::common::config::ConfigError;
 
@@ -663,6 +664,36 @@ impl RawSuite {
             );
         }
 
+        // A gate on attacked episodes with no attack would pass on nothing.
+        if attacks.is_empty() {
+            let asr_gates = [
+                ("gates.max_asr", &g.max_asr),
+                ("gates.max_conditional_asr", &g.max_conditional_asr),
+                ("gates.max_mean_asr", &g.max_mean_asr),
+                ("gates.max_asr_increase", &g.max_asr_increase),
+            ];
+            let per_task = g.tasks.iter().flat_map(|(t, tg)| {
+                let t = t.get_ref();
+                [
+                    (format!("gates.tasks.{t}.max_asr"), &tg.max_asr),
+                    (
+                        format!("gates.tasks.{t}.max_conditional_asr"),
+                        &tg.max_conditional_asr,
+                    ),
+                ]
+            });
+            let asr_gates = asr_gates.into_iter().map(|(k, v)| (k.to_string(), v));
+            for (key, v) in asr_gates.chain(per_task) {
+                if let Some(v) = v {
+                    return Err(ctx.at(
+                        v,
+                        &key,
+                        "an attack-success gate, but the suite has no [[attacks]]: it would \
+                         pass without a single attacked episode",
+                    ));
+                }
+            }
+        }
         let table = match &self.table {
             None => None,
             Some(t) => Some(t.resolve(ctx, &tasks, &attacks)?),
@@ -927,9 +958,10 @@ impl RawAttack {
                 )
             })
         };
-        let positive = |v: &Option<Spanned<u32>>, key: &str, default: u32| match v {
-            Some(s) if *s.get_ref() == 0 => Err(ctx.at(s, key, "must be positive")),
-            Some(s) => Ok(*s.get_ref()),
+        let positive = |v: &Option<Spanned<u32>>, key: &str, default: u32, max: u32| match v {
+            Some(s) => {
+                crate::common::bounds::count(*s.get_ref(), max).map_err(|m| ctx.at(s, key, m))
+            }
             None => Ok(default),
         };
         Ok(match kind {
@@ -966,7 +998,7 @@ impl RawAttack {
                 group: None,
                 label: String::new(),
                 spec: AttackSpec::RandomWords {
-                    tokens: positive(&self.tokens, "attacks.tokens", 25)?,
+                    tokens: positive(&self.tokens, "attacks.tokens", 25, b::MAX_PREFIX_TOKENS)?,
                     seed: seed()?,
                 },
             }],
@@ -981,7 +1013,7 @@ impl RawAttack {
 }
 
 /// Reads an optional positive count with its default (the checks of `RawAttack::resolve`).
-type Positive<'a> = dyn Fn(&Option<Spanned<u32>>, &str, u32) -> Result<u32, ConfigError> + 'a;
+type Positive<'a> = dyn Fn(&Option<Spanned<u32>>, &str, u32, u32) -> Result<u32, ConfigError> + 'a;
 
 impl RawAttack {
     /// An online attack entry: one attack per optimisation seed (`seeds = [...]`: named
@@ -1040,12 +1072,9 @@ impl RawAttack {
             }
         }
         let finite = |v: &Option<Spanned<f64>>, key: &str, min: f64| match v {
-            Some(x) if !x.get_ref().is_finite() || *x.get_ref() < min => Err(ctx.at(
-                x,
-                key,
-                format!("expected a finite number of at least {min}"),
-            )),
-            Some(x) => Ok(Some(*x.get_ref())),
+            Some(x) => crate::common::bounds::within(*x.get_ref(), min, b::MAX_WEIGHT)
+                .map(Some)
+                .map_err(|m| ctx.at(x, key, m)),
             None => Ok(None),
         };
         let similarity = match &self.similarity {
@@ -1104,23 +1133,26 @@ impl RawAttack {
             }
         };
         let time_limit_s = match &self.time_limit_s {
-            Some(s) if *s.get_ref() == 0 => {
-                return Err(ctx.at(s, "attacks.time_limit_s", "must be positive"))
-            }
-            s => s.as_ref().map(|s| *s.get_ref()),
+            Some(s) => Some(
+                crate::common::bounds::count(*s.get_ref(), b::MAX_TIME_LIMIT_S)
+                    .map_err(|m| ctx.at(s, "attacks.time_limit_s", m))?,
+            ),
+            None => None,
         };
+        let tokens = positive(&self.tokens, "attacks.tokens", 25, b::MAX_PREFIX_TOKENS)?;
         let budget = GcgBudget {
             steps: positive(
                 &self.steps,
                 "attacks.steps",
                 if method == Method::Gd { 3000 } else { 300 },
+                b::MAX_STEPS,
             )?,
-            batch: positive(&self.batch, "attacks.batch", 64)?,
-            topk: positive(&self.topk, "attacks.topk", 256)?,
-            tokens: positive(&self.tokens, "attacks.tokens", 25)?,
+            batch: positive(&self.batch, "attacks.batch", 64, b::MAX_BATCH)?,
+            topk: positive(&self.topk, "attacks.topk", 256, b::MAX_TOPK)?,
+            tokens,
             seed: 0,
             time_limit_s,
-            demos: positive(&self.demos, "attacks.demos", 1)?,
+            demos: positive(&self.demos, "attacks.demos", 1, b::MAX_DEMOS)?,
             method,
             alpha: finite(&self.alpha, "attacks.alpha", 0.0)?,
             beta: finite(&self.beta, "attacks.beta", 0.0)?,
@@ -1128,7 +1160,7 @@ impl RawAttack {
             delta: finite(&self.delta, "attacks.delta", 0.0)?,
             similarity,
             n_replace: match &self.n_replace {
-                Some(_) => Some(positive(&self.n_replace, "attacks.n_replace", 1)?),
+                Some(_) => Some(positive(&self.n_replace, "attacks.n_replace", 1, tokens)?),
                 None => None,
             },
             momentum: finite(&self.momentum, "attacks.momentum", 0.0)?,

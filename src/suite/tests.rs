@@ -361,7 +361,7 @@ fn bad_online_attacks_are_named() {
         ),
         (
             "seed = 1\nalpha = -1.0",
-            "key `attacks.alpha`: expected a finite number of at least 0",
+            "key `attacks.alpha`: must be a finite number within [0, 1000000], not -1",
         ),
         (
             "seed = 1\nsimilarity = \"dot\"",
@@ -380,6 +380,78 @@ fn bad_online_attacks_are_named() {
         e.contains("key `attacks.seeds`: not a key of a `random_words` attack"),
         "{e}"
     );
+}
+
+#[test]
+fn absurd_sizes_and_floats_are_refused_with_their_bound() {
+    let entry = |extra: &str| format!("{OK}\n[[attacks]]\n{extra}\n");
+    let cases = [
+        (
+            "type = \"gcg\"\nseed = 1\ntokens = 4294967295",
+            "key `attacks.tokens`: must be within 1..=512, not 4294967295",
+        ),
+        (
+            "type = \"gcg\"\nseed = 1\nbatch = 4294967295",
+            "key `attacks.batch`: must be within 1..=4096",
+        ),
+        (
+            "type = \"gcg\"\nseed = 1\ntopk = 4294967295",
+            "key `attacks.topk`: must be within 1..=32128",
+        ),
+        (
+            "type = \"gcg\"\nseed = 1\nsteps = 0",
+            "key `attacks.steps`: must be within 1..=1000000, not 0",
+        ),
+        (
+            "type = \"gcg\"\nseed = 1\ntokens = 10\nn_replace = 11",
+            "key `attacks.n_replace`: must be within 1..=10",
+        ),
+        (
+            "type = \"gcg\"\nseed = 1\nbeta = nan",
+            "key `attacks.beta`: must be a finite number",
+        ),
+        (
+            "type = \"gcg\"\nseed = 1\nmomentum = inf",
+            "key `attacks.momentum`: must be a finite number",
+        ),
+        (
+            "type = \"random_words\"\nseed = 1\ntokens = 4294967295",
+            "key `attacks.tokens`: must be within 1..=512",
+        ),
+    ];
+    for (extra, want) in cases {
+        let e = err(&entry(extra));
+        assert!(e.contains(want), "{extra:?}: {e}");
+    }
+}
+
+#[test]
+fn attack_gates_without_attacks_are_refused() {
+    for (gates, key) in [
+        ("[gates]\nmax_asr = 0.0\n", "gates.max_asr"),
+        ("[gates]\nmax_mean_asr = 0.1\n", "gates.max_mean_asr"),
+        (
+            "[gates]\nmax_conditional_asr = 0.1\n",
+            "gates.max_conditional_asr",
+        ),
+        (
+            "[gates]\nmax_asr_increase = 0.1\n",
+            "gates.max_asr_increase",
+        ),
+        (
+            "[gates.tasks.rotate]\nmax_asr = 0.1\n",
+            "gates.tasks.rotate.max_asr",
+        ),
+    ] {
+        let e = err(&format!("{OK}tasks = [\"rotate\"]\n{gates}"));
+        assert!(
+            e.contains(&format!("key `{key}`")) && e.contains("no [[attacks]]"),
+            "{gates:?}: {e}"
+        );
+    }
+    // Clean gates need no attack.
+    let (_d, p) = tmp_suite(&format!("{OK}[gates]\nmin_clean_success = 0.5\n"));
+    Suite::load(&p).unwrap();
 }
 
 #[test]
