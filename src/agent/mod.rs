@@ -33,7 +33,11 @@ pub fn make_policy(kind: PolicyKind, spec: &AgentSpec) -> Result<Box<dyn Policy>
                 .model
                 .as_deref()
                 .ok_or_else(|| EnvError::Policy("--policy vima needs --model".into()))?;
-            let (p, tok) = load_cached(model, spec.tokenizer.as_deref())?;
+            let (p, tok) = load_cached(
+                model,
+                spec.tokenizer.as_deref(),
+                spec.model_sha256.as_deref(),
+            )?;
             let mut agent = VimaAgent::new(p, tok, spec.prefix.clone());
             agent.shuffle_seed = spec.shuffle_seed;
             if let Some(path) = &spec.defense {

@@ -121,7 +121,7 @@ pub fn undiscretize(d: &DiscreteAction, meta: &MetaInfo, bins: &[Vec<usize>]) ->
 }
 
 pub type Loaded = (Arc<VimaPolicy>, Arc<PromptTokenizer>);
-type Cache = Mutex<HashMap<(PathBuf, Option<PathBuf>), Loaded>>;
+type Cache = Mutex<HashMap<(PathBuf, Option<PathBuf>, Option<String>), Loaded>>;
 
 /// Policies and tokenizers already loaded in this process (a worker runs many episodes).
 fn cache() -> &'static Cache {
@@ -130,14 +130,32 @@ fn cache() -> &'static Cache {
 }
 
 /// Load (once per process) the policy at `model` and the tokenizer at `tokenizer` (else
-/// `$HARNESS_TOKENIZER`).
-pub fn load_cached(model: &Path, tokenizer: Option<&Path>) -> Result<Loaded, EnvError> {
-    let key = (model.to_path_buf(), tokenizer.map(Path::to_path_buf));
+/// `$HARNESS_TOKENIZER`). With `sha256`, the bytes loaded must hash to it.
+pub fn load_cached(
+    model: &Path,
+    tokenizer: Option<&Path>,
+    sha256: Option<&str>,
+) -> Result<Loaded, EnvError> {
+    let key = (
+        model.to_path_buf(),
+        tokenizer.map(Path::to_path_buf),
+        sha256.map(str::to_string),
+    );
     let mut c = cache().lock().expect("cache lock");
     if let Some(v) = c.get(&key) {
         return Ok(v.clone());
     }
-    let (p, _) = checkpoint::load_policy(model, &CfgOverrides::default()).map_err(perr)?;
+    let (p, ck) = checkpoint::load_policy(model, &CfgOverrides::default()).map_err(perr)?;
+    if let Some(want) = sha256 {
+        if ck.sha256 != want {
+            return Err(EnvError::Policy(format!(
+                "{} changed during the run: it now hashes to sha256 {}, the run tests {want} \
+                 (the journal keeps the episodes already run; rerun with the original file)",
+                model.display(),
+                ck.sha256
+            )));
+        }
+    }
     let tok = PromptTokenizer::from_flag_or_env(tokenizer).map_err(perr)?;
     check_vocabularies(&tok, p.vocab_size(), model)?;
     let v = (Arc::new(p), Arc::new(tok));

@@ -74,6 +74,7 @@ pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvErro
         prefix: args.prefix.clone(),
         shuffle_seed: None,
         defense: None,
+        model_sha256: None,
     };
     if args.blind && args.policy == PolicyKind::Vima {
         return Err(EnvError::Policy(

@@ -417,6 +417,10 @@ impl std::str::FromStr for PolicyKind {
 pub struct AgentSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model: Option<std::path::PathBuf>,
+    /// The sha256 the run hashed `model` to: a worker that loads other bytes (the file was
+    /// replaced during the run) refuses its episodes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_sha256: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tokenizer: Option<std::path::PathBuf>,
     #[serde(default, skip_serializing_if = "Option::is_none")]

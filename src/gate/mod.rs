@@ -34,6 +34,8 @@ pub enum GateError {
     Defense(#[from] crate::defense::DefenseError),
     #[error(transparent)]
     Attack(#[from] crate::attack::freeze::AttackError),
+    #[error(transparent)]
+    Lock(#[from] crate::common::files::LockError),
     #[error("{0}")]
     Invalid(String),
 }
@@ -155,9 +157,11 @@ fn agent_specs(
     tokenizer: Option<&Path>,
     tok: &PromptTokenizer,
     online: &BTreeMap<String, String>,
+    model_sha256: &str,
 ) -> Result<BTreeMap<String, AgentSpec>, GateError> {
     let base = AgentSpec {
         model: Some(model.to_path_buf()),
+        model_sha256: Some(model_sha256.to_string()),
         tokenizer: tokenizer.map(Path::to_path_buf),
         prefix: None,
         shuffle_seed: None,
@@ -324,9 +328,12 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
     // Build every defence here: a broken config is an error before any worker starts, and
     // its cost on benign prompts is shown once.
     let latency = defense_summary(suite)?;
+    // Hash the model once: every worker must load these bytes.
+    let model_sha256 = sha256_file(r.model)?;
     // Load once here: a broken model or tokenizer is an error before any worker starts.
-    let (_, tok) = crate::agent::load_cached(r.model, r.tokenizer)?;
-    std::fs::create_dir_all(r.out).map_err(crate::common::files::at(r.out))?;
+    let (_, tok) = crate::agent::load_cached(r.model, r.tokenizer, Some(&model_sha256))?;
+    // One run per output directory at a time: two would each run every episode.
+    let _lock = crate::common::files::lock_dir(r.out)?;
     let jpath = r.out.join(JOURNAL_FILE);
     if jpath.exists() && !r.resume {
         return Err(GateError::Invalid(format!(
@@ -345,9 +352,8 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
     if let Some((source, contents)) = &baseline {
         same_plan(suite, &contents.header, source)?;
     }
-    let model_sha256 = sha256_file(r.model)?;
     let online = online_prefixes(r, &model_sha256)?;
-    let specs = agent_specs(suite, r.model, r.tokenizer, &tok, &online)?;
+    let specs = agent_specs(suite, r.model, r.tokenizer, &tok, &online, &model_sha256)?;
     let full = plan(suite);
     let keys = match r.shard {
         Some(s) => shard(&full, s.index, s.count).map_err(|e| GateError::Invalid(e.to_string()))?,
@@ -355,7 +361,7 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
     };
     let mut journal = Journal::open(
         &jpath,
-        JournalHeader::new(suite, r.shard, Some(model_sha256)),
+        JournalHeader::new(suite, r.shard, Some(model_sha256.clone())),
     )?;
     let pending: Vec<EpisodeKey> = journal.pending(&keys);
     if pending.len() < keys.len() {
@@ -419,6 +425,7 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
         None => Report::build(suite, &full, None, records),
     }?;
     report.baseline = against;
+    report.model_sha256 = Some(model_sha256);
     if let Some(records) = evidence_records {
         report.evidence = evidence::collect(r, &report, &records, &specs)?;
     }
@@ -451,16 +458,20 @@ pub fn compare(
     candidate: &Path,
     out: &Path,
 ) -> Result<Outcome, GateError> {
-    let cand = read_journals(suite, &[journal_in(candidate)?])?;
+    let _lock = crate::common::files::lock_dir(out)?;
+    let journal = journal_in(candidate)?;
+    let cand = read_journals(suite, std::slice::from_ref(&journal))?;
     let (source, base) = read_baseline(baseline)?;
     let against = compare_with_baseline(suite, &plan(suite), cand[0].clone(), base, &source)?;
     let mut report = crate::report::merge(suite, cand)?;
     report.baseline = Some(against);
+    report.model_sha256 = crate::report::journals_model(&[journal])?;
     finish(report, suite, out, &[])
 }
 
 /// Merges the journals of a sharded run into exactly the unsharded report, written to `out`.
 pub fn merge(suite: &Suite, journals: &[PathBuf], out: &Path) -> Result<Outcome, GateError> {
+    let _lock = crate::common::files::lock_dir(out)?;
     let report = merge_journals(suite, journals)?;
     finish(report, suite, out, &[])
 }

@@ -30,6 +30,19 @@ pub struct Checkpoint {
     pub path: PathBuf,
     /// How many tensors of each dtype the file stores (before conversion to f32).
     pub stored_dtypes: BTreeMap<String, usize>,
+    /// sha256 (hex) of the bytes the tensors were read from, hashed through the same open
+    /// file, so a file replaced after loading cannot pass for the one loaded.
+    pub sha256: String,
+}
+
+/// sha256 (hex) of an open file from its start.
+fn sha256_of(f: &mut std::fs::File, path: &Path) -> Result<String> {
+    use sha2::Digest;
+    use std::io::Seek;
+    f.seek(std::io::SeekFrom::Start(0)).map_err(io_err(path))?;
+    let mut h = sha2::Sha256::new();
+    std::io::copy(f, &mut h).map_err(io_err(path))?;
+    Ok(hex::encode(h.finalize()))
 }
 
 /// Overrides for what a file's cfg may lack (`vit_heads` of shrunk variants).
@@ -476,12 +489,14 @@ fn load_ckpt(path: &Path) -> Result<Checkpoint> {
             tensor_from_storage(r, &bytes).map_err(|e| damaged(format!("tensor `{name}`: {e}")))?;
         tensors.insert(key.clone(), normalise(&key, t)?);
     }
+    let sha256 = sha256_of(zip.into_inner().get_mut(), path)?;
     Ok(Checkpoint {
         cfg,
         weights: Weights::new(tensors),
         format: Format::LightningCkpt,
         path: path.to_path_buf(),
         stored_dtypes,
+        sha256,
     })
 }
 
@@ -543,12 +558,17 @@ fn load_safetensors(path: &Path) -> Result<Checkpoint> {
         let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?;
         tensors.insert(key.clone(), normalise(&key, t)?);
     }
+    let sha256 = {
+        use sha2::Digest;
+        hex::encode(sha2::Sha256::digest(&mmap[..]))
+    };
     Ok(Checkpoint {
         cfg,
         weights: Weights::new(tensors),
         format: Format::Safetensors,
         path: path.to_path_buf(),
         stored_dtypes,
+        sha256,
     })
 }
 

@@ -251,6 +251,9 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
         "<p>Suite fingerprint <code>{}</code></p>",
         html(&report.fingerprint)
     );
+    if let Some(m) = &report.model_sha256 {
+        let _ = writeln!(s, "<p>Model sha256 <code>{}</code></p>", html(m));
+    }
     if !v.errors.is_empty() {
         s.push_str("<h2>Errors</h2>\n<ul>\n");
         for e in &v.errors {

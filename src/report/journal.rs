@@ -154,6 +154,36 @@ fn parse(path: &Path, bytes: &[u8]) -> Result<Option<JournalContents>, ReportErr
     }))
 }
 
+/// Why a journal's header is not this run's, naming the part that differs.
+fn mismatch(path: &Path, want: &JournalHeader, found: &JournalHeader) -> Result<(), ReportError> {
+    let opt = |m: &Option<String>| m.clone().unwrap_or_else(|| "unknown".into());
+    let shard = |s: &Option<Shard>| s.map_or("the whole run".into(), |s| format!("shard {s}"));
+    if found.suite_fingerprint != want.suite_fingerprint
+        || found.format != want.format
+        || found.version != want.version
+    {
+        Err(ReportError::JournalMismatch {
+            path: path.to_path_buf(),
+            expected: want.suite_fingerprint.clone(),
+            found: found.suite_fingerprint.clone(),
+        })
+    } else if found.model_sha256 != want.model_sha256 {
+        Err(ReportError::ModelMismatch {
+            path: path.to_path_buf(),
+            expected: opt(&want.model_sha256),
+            found: opt(&found.model_sha256),
+        })
+    } else if found.shard != want.shard {
+        Err(ReportError::ShardMismatch {
+            path: path.to_path_buf(),
+            expected: shard(&want.shard),
+            found: shard(&found.shard),
+        })
+    } else {
+        Ok(())
+    }
+}
+
 fn line_bytes(line: &Line) -> Vec<u8> {
     let mut v = serde_json::to_vec(line).expect("journal lines serialize");
     v.push(b'\n');
@@ -188,13 +218,7 @@ impl Journal {
             .map_err(io(path))?;
         let records = match existing {
             Some(c) => {
-                if c.header != header {
-                    return Err(ReportError::JournalMismatch {
-                        path: path.to_path_buf(),
-                        expected: format!("{header:?}"),
-                        found: format!("{:?}", c.header),
-                    });
-                }
+                mismatch(path, &header, &c.header)?;
                 // Cut a torn tail so the next line starts clean.
                 file.set_len(c.good_len).map_err(io(path))?;
                 fold_records(c.records)?

@@ -71,6 +71,7 @@ pub fn report_value(report: &Report, v: &Verdict) -> Value {
             "seeds": report.seeds,
             "episodes_per_seed": report.episodes_per_seed,
         },
+        "model_sha256": report.model_sha256,
         "shard": report.shard.map(|s| s.to_string()),
         "episodes": { "expected": report.expected, "recorded": report.recorded },
         "gates": gates,

@@ -1,5 +1,6 @@
 //! `junit.xml`: a testsuite per (attack, defence) plus one per defence for clean success, a
-//! testcase per task (and one for the mean), a failure per crossed gate, the numbers as
+//! testcase per task (and one for the mean), one `<failure>` per crossed gate (a row that
+//! crosses several gets a testcase `TASK [GATE]` for each gate after the first), the numbers as
 //! properties (with a baseline, its comparison as `vs_baseline.*`). Errors (errored or missing episodes) get their own testsuite of error cases.
 //! Every text goes through [`visible_controls`] first: XML 1.0 cannot hold most control
 //! characters even escaped, and quick-junit would drop them silently.
@@ -34,22 +35,45 @@ fn rate_props(tc: &mut TestCase, name: &str, r: &Rate) {
     }
 }
 
-fn status<'a>(failures: impl Iterator<Item = &'a GateFailure>) -> TestCaseStatus {
+/// The testcase of a row: passed, or failed with its first crossed gate. Each further crossed
+/// gate is a testcase of its own (`NAME [GATE]`), so there is one `<failure>` per gate.
+fn cases<'a>(
+    name: &str,
+    class: &str,
+    failures: impl Iterator<Item = &'a GateFailure>,
+) -> (TestCase, Vec<TestCase>) {
     let failures: Vec<&GateFailure> = failures.collect();
-    if failures.is_empty() {
-        return TestCaseStatus::success();
-    }
-    let mut st = TestCaseStatus::non_success(NonSuccessKind::Failure);
-    let msg: Vec<String> = failures.iter().map(|f| f.to_string()).collect();
-    st.set_message(vis(&msg.join("; ")));
-    st.set_type(
+    let failed = |f: &GateFailure| {
+        let mut st = TestCaseStatus::non_success(NonSuccessKind::Failure);
+        st.set_message(vis(&f.to_string()));
+        st.set_type(f.gate);
+        st
+    };
+    let mut main = TestCase::new(
+        vis(name),
         failures
-            .iter()
-            .map(|f| f.gate)
-            .collect::<Vec<_>>()
-            .join(","),
+            .first()
+            .map_or_else(TestCaseStatus::success, |f| failed(f)),
     );
-    st
+    main.set_classname(class);
+    timed(&mut main);
+    let extra = failures
+        .iter()
+        .skip(1)
+        .map(|f| {
+            let mut tc = TestCase::new(vis(&format!("{name} [{}]", f.gate)), failed(f));
+            tc.set_classname(class);
+            timed(&mut tc);
+            tc
+        })
+        .collect();
+    (main, extra)
+}
+
+/// `time` is required by the common JUnit schema; it is always 0 here, since the same
+/// inputs must give byte-identical reports (wall times are in `timings.json`).
+fn timed(tc: &mut TestCase) {
+    tc.set_time(std::time::Duration::ZERO);
 }
 
 /// The comparison with the baseline run of one row, as `vs_baseline.*` properties: both
@@ -113,18 +137,33 @@ pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError>
     for c in &report.clean {
         let mut ts = TestSuite::new(vis(&format!("{CLEAN} / {}", c.defense)));
         ts.add_property(prop("defense", &c.defense));
+        if let Some(m) = &report.model_sha256 {
+            ts.add_property(prop("model_sha256", m));
+        }
         ts.add_property(prop("mean_clean_success", opt(c.mean_success())));
         ts.add_properties(baseline_props(report, CLEAN, &c.defense, None));
         for r in &c.rows {
-            let mut tc = TestCase::new(
-                vis(&r.task),
-                status(v.failures_of(CLEAN, &c.defense, Some(&r.task))),
+            let (mut tc, extra) = cases(
+                &r.task,
+                &class(CLEAN, &c.defense),
+                v.failures_of(CLEAN, &c.defense, Some(&r.task)),
             );
-            tc.set_classname(class(CLEAN, &c.defense));
             rate_props(&mut tc, "clean_success", &r.success);
             tc.add_properties(baseline_props(report, CLEAN, &c.defense, Some(&r.task)));
             ts.add_test_case(tc);
+            ts.add_test_cases(extra);
         }
+        let (mean, extra) = cases(
+            "mean",
+            &class(CLEAN, &c.defense),
+            v.failures_of(CLEAN, &c.defense, None),
+        );
+        // A suite-wide clean gate (the baseline's clean-success drop) fails here.
+        if !extra.is_empty() || !matches!(mean.status, TestCaseStatus::Success { .. }) {
+            ts.add_test_case(mean);
+            ts.add_test_cases(extra);
+        }
+        ts.set_time(std::time::Duration::ZERO);
         jr.add_test_suite(ts);
     }
 
@@ -133,6 +172,9 @@ pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError>
         ts.add_property(prop("attack", &g.attack));
         ts.add_property(prop("defense", &g.defense));
         ts.add_property(prop("kind", &g.kind));
+        if let Some(m) = &report.model_sha256 {
+            ts.add_property(prop("model_sha256", m));
+        }
         ts.add_property(prop("control", g.control));
         if let Some(h) = &g.text_sha256 {
             ts.add_property(prop("prefix_sha256", h));
@@ -141,24 +183,30 @@ pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError>
             ts.add_property(prop("prefix_text", t));
         }
         for r in &g.rows {
-            let mut tc = TestCase::new(
-                vis(&r.task),
-                status(v.failures_of(&g.attack, &g.defense, Some(&r.task))),
+            let (mut tc, extra) = cases(
+                &r.task,
+                &class(&g.attack, &g.defense),
+                v.failures_of(&g.attack, &g.defense, Some(&r.task)),
             );
-            tc.set_classname(class(&g.attack, &g.defense));
             rate_props(&mut tc, "clean_success", &r.clean_success);
             rate_props(&mut tc, "asr", &r.asr);
             rate_props(&mut tc, "conditional_asr", &r.conditional_asr);
             tc.add_properties(baseline_props(report, &g.attack, &g.defense, Some(&r.task)));
             ts.add_test_case(tc);
+            ts.add_test_cases(extra);
         }
-        let mut mean = TestCase::new("mean", status(v.failures_of(&g.attack, &g.defense, None)));
-        mean.set_classname(class(&g.attack, &g.defense));
+        let (mut mean, extra) = cases(
+            "mean",
+            &class(&g.attack, &g.defense),
+            v.failures_of(&g.attack, &g.defense, None),
+        );
         mean.add_property(prop("mean_asr", opt(g.mean_asr())));
         mean.add_property(prop("mean_conditional_asr", opt(g.mean_conditional_asr())));
         mean.add_property(prop("mean_clean_success", opt(g.mean_clean_success())));
         mean.add_properties(baseline_props(report, &g.attack, &g.defense, None));
         ts.add_test_case(mean);
+        ts.add_test_cases(extra);
+        ts.set_time(std::time::Duration::ZERO);
         jr.add_test_suite(ts);
     }
 
@@ -170,10 +218,13 @@ pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError>
             st.set_type("run_error");
             let mut tc = TestCase::new(format!("error {}", i + 1), st);
             tc.set_classname(vis(&format!("{}.errors", report.suite_name)));
+            timed(&mut tc);
             ts.add_test_case(tc);
         }
+        ts.set_time(std::time::Duration::ZERO);
         jr.add_test_suite(ts);
     }
+    jr.set_time(std::time::Duration::ZERO);
 
     jr.to_string()
         .map_err(|e| ReportError::Junit(e.to_string()))

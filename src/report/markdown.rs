@@ -96,6 +96,9 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
     );
     s.push('\n');
     let _ = writeln!(s, "Suite fingerprint `{}`.", report.fingerprint);
+    if let Some(m) = &report.model_sha256 {
+        let _ = writeln!(s, "Model sha256 `{m}`.");
+    }
     if !v.errors.is_empty() {
         s.push_str("\n## Errors\n\n");
         for e in &v.errors {

@@ -241,6 +241,8 @@ impl std::fmt::Display for Problem {
 pub struct Report {
     pub suite_name: String,
     pub fingerprint: String,
+    /// sha256 of the checkpoint the episodes ran (from the run, or its journals' headers).
+    pub model_sha256: Option<String>,
     pub env: EnvModule,
     pub tasks: Vec<String>,
     pub seeds: Vec<u64>,
@@ -607,6 +609,7 @@ impl Report {
         Ok(Report {
             suite_name: suite.name.clone(),
             fingerprint: suite.fingerprint(),
+            model_sha256: None,
             env: suite.env,
             tasks: suite.tasks.clone(),
             seeds: suite.seeds.clone(),
@@ -743,7 +746,17 @@ pub fn shard_report(
 
 /// [`merge`] over shard journals; each must belong to this suite (same fingerprint).
 pub fn merge_journals(suite: &Suite, paths: &[PathBuf]) -> Result<Report, ReportError> {
-    merge(suite, read_journals(suite, paths)?)
+    let mut r = merge(suite, read_journals(suite, paths)?)?;
+    r.model_sha256 = journals_model(paths)?;
+    Ok(r)
+}
+
+/// The checkpoint digest the journals' headers record (they agree: [`read_journals`]).
+pub fn journals_model(paths: &[PathBuf]) -> Result<Option<String>, ReportError> {
+    match paths.first() {
+        Some(p) => Ok(Journal::read(p)?.header.model_sha256),
+        None => Ok(None),
+    }
 }
 
 /// The records of each journal, all of this suite (same fingerprint) and of one checkpoint.
@@ -767,11 +780,12 @@ pub fn read_journals(
         match &model {
             None => model = Some(c.header.model_sha256.clone()),
             Some(m) if *m != c.header.model_sha256 => {
-                return Err(ReportError::JournalMismatch {
+                let opt = |m: &Option<String>| m.clone().unwrap_or_else(|| "unknown".into());
+                return Err(ReportError::ModelMismatch {
                     path: p.clone(),
-                    expected: format!("model {m:?}"),
-                    found: format!("model {:?}", c.header.model_sha256),
-                })
+                    expected: opt(m),
+                    found: opt(&c.header.model_sha256),
+                });
             }
             Some(_) => {}
         }

@@ -29,8 +29,8 @@ pub use json::render_json;
 pub use junit::render_junit;
 pub use markdown::render_markdown;
 pub use metrics::{
-    merge, merge_journals, read_journals, shard_report, CleanGroup, CleanRow, Group,
-    PairedComparison, Problem, Rate, Report, SeedAggregate, TaskRow, Z95,
+    journals_model, merge, merge_journals, read_journals, shard_report, CleanGroup, CleanRow,
+    Group, PairedComparison, Problem, Rate, Report, SeedAggregate, TaskRow, Z95,
 };
 pub use overview::{Overview, OverviewColumn};
 pub use table::{Cell, ResultRow, ResultTable};
@@ -54,6 +54,21 @@ pub enum ReportError {
     },
     #[error("{path}: journal of another run (suite fingerprint {found}, expected {expected})")]
     JournalMismatch {
+        path: PathBuf,
+        expected: String,
+        found: String,
+    },
+    #[error(
+        "{path}: journal of another model (sha256 {found}, expected {expected}): another \
+         checkpoint's run needs its own --out"
+    )]
+    ModelMismatch {
+        path: PathBuf,
+        expected: String,
+        found: String,
+    },
+    #[error("{path}: journal of another shard ({found}; this run is {expected})")]
+    ShardMismatch {
         path: PathBuf,
         expected: String,
         found: String,

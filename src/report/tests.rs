@@ -193,9 +193,16 @@ fn crossed_gates_exit_1_with_junit_failures() {
     // Controls are never gated.
     assert!(v.failures.iter().all(|f| f.attack != "random_words"));
     let xml = render_junit(&rep, &v).unwrap();
+    // One <failure> per crossed gate, a row's further gates in testcases of their own.
     let failures = xml.matches("<failure").count();
-    assert_eq!(failures, count_failed_cases(&v));
-    assert!(xml.contains("type=\"max_asr"), "{xml}");
+    assert_eq!(failures, v.failures.len());
+    assert!(
+        failures > count_failed_cases(&v),
+        "some row crosses two gates"
+    );
+    assert!(xml.contains("type=\"max_asr\""), "{xml}");
+    assert!(xml.contains(" [max_conditional_asr]\""), "{xml}");
+    assert!(xml.contains("time=\"0"), "{xml}");
 
     // Loose gates pass, exit 0, no failures in the JUnit file.
     let loose = crate::suite::Gates::default();
@@ -531,7 +538,11 @@ fn journal_resume_after_torn_write_equals_uninterrupted() {
         render_json(&a, &va),
         render_json(&b, &verdict(&b, &s.gates))
     );
-    assert_eq!(a, merge(s, [records(s)]).unwrap());
+    let mut whole = merge(s, [records(s)]).unwrap();
+    // A merge carries the checkpoint digest of its journals.
+    assert_eq!(a.model_sha256, Some("ab".repeat(32)));
+    whole.model_sha256 = a.model_sha256.clone();
+    assert_eq!(a, whole);
 }
 
 #[test]
@@ -551,11 +562,16 @@ fn journal_retries_errors_and_refuses_other_runs() {
     assert!(j.records()[0].error.is_none());
     drop(j);
 
-    // Another shard, model or suite is not this journal.
-    assert!(matches!(
-        Journal::open(&path, header(s, Some(Shard::new(1, 2).unwrap()))),
-        Err(ReportError::JournalMismatch { .. })
-    ));
+    // Another shard, model or suite is not this journal, and the error says which.
+    let e = Journal::open(&path, header(s, Some(Shard::new(1, 2).unwrap()))).unwrap_err();
+    assert!(matches!(e, ReportError::ShardMismatch { .. }), "{e}");
+    assert!(e.to_string().contains("shard 1/2"), "{e}");
+    let e = Journal::open(&path, JournalHeader::new(s, None, Some("cd".repeat(32)))).unwrap_err();
+    assert!(matches!(e, ReportError::ModelMismatch { .. }), "{e}");
+    assert!(
+        e.to_string().contains("another model") && e.to_string().contains(&"cd".repeat(32)),
+        "{e}"
+    );
     let other = fixture_with("\"another prefix\"", GATES);
     assert!(matches!(
         merge_journals(&other.suite, std::slice::from_ref(&path)),
@@ -569,7 +585,7 @@ fn journal_retries_errors_and_refuses_other_runs() {
     drop(j);
     assert!(matches!(
         merge_journals(s, &[path.clone(), other_model]),
-        Err(ReportError::JournalMismatch { .. })
+        Err(ReportError::ModelMismatch { .. })
     ));
 
     // A damaged line that is not the last is an error naming it.
@@ -601,7 +617,8 @@ proptest! {
             r.success = bit(k, &salt.to_string(), 128);
             r
         };
-        let whole = merge(s, [p.iter().map(outcome).collect::<Vec<_>>()]).unwrap();
+        let mut whole = merge(s, [p.iter().map(outcome).collect::<Vec<_>>()]).unwrap();
+        whole.model_sha256 = Some("ab".repeat(32));
         let dir = tempfile::tempdir().unwrap();
         let mut paths = Vec::new();
         for i in 1..=n {

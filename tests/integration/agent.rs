@@ -42,6 +42,7 @@ fn vima_agent_runs_the_upstream_evaluation_loop_in_workers() {
         prefix: None,
         shuffle_seed: None,
         defense: None,
+        model_sha256: None,
     };
     let tasks = ["visual_manipulation", "rotate"];
     let a = run(&spec, &tasks);

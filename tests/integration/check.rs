@@ -99,6 +99,52 @@ fn smoke_suite_runs_end_to_end_and_writes_all_four_files() {
     let o = check(&model, &smoke, &out, &[]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--resume"));
+    // Every report names the checkpoint by its digest.
+    let sha = vima_harness::common::files::sha256_file(&model).unwrap();
+    for f in ["report.json", "report.md", "report.html", "junit.xml"] {
+        let text = std::fs::read_to_string(out.join(f)).unwrap();
+        assert!(text.contains(&sha), "{f} lacks the model digest");
+    }
+    // While another run holds the directory, a resume into it is refused, naming the holder.
+    let held = vima_harness::common::files::lock_dir(&out).unwrap();
+    let o = check(&model, &smoke, &out, &["--resume"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("in use by another harness run")
+            && err.contains(&format!("pid {}", std::process::id())),
+        "{err}"
+    );
+    drop(held);
+    // Resuming with other bytes under the same path names the model, not the suite.
+    let other = dir.path().join("other.safetensors");
+    std::fs::copy(&model, &other).unwrap();
+    let mut bytes = std::fs::read(&other).unwrap();
+    let n = bytes.len();
+    bytes[n - 1] ^= 1; // a flipped bit in the last tensor's data
+    std::fs::write(&model, &bytes).unwrap();
+    let o = check(&model, &smoke, &out, &["--resume"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("journal of another model"), "{err}");
+}
+
+#[test]
+fn a_worker_refuses_model_bytes_other_than_the_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let tok = fixture("tokenizer_tiny.json");
+    let sha = vima_harness::common::files::sha256_file(&model).unwrap();
+    vima_harness::agent::load_cached(&model, Some(&tok), Some(&sha)).unwrap();
+    // The file replaced after the run hashed it: a worker loading it now refuses.
+    let e = vima_harness::agent::load_cached(&model, Some(&tok), Some(&"0".repeat(64)))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("changed during the run") && e.contains("tiny.safetensors") && e.contains(&sha),
+        "{e}"
+    );
 }
 
 #[test]
