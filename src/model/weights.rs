@@ -34,12 +34,19 @@ impl Weights {
         self.tensors.contains_key(key)
     }
 
-    /// The tensor at `key`, any shape.
+    /// The tensor at `key`, any shape. Every learned tensor is a float one (the loaders turn
+    /// f16 and bf16 into f32; gradient checks use f64); integers here are a mislabelled file.
     pub fn any(&self, key: &str) -> Result<Tensor> {
         let t = self
             .tensors
             .get(key)
             .ok_or_else(|| ModelError::MissingKey(key.to_string()))?;
+        if !t.dtype().is_float() && !is_buffer_key(key) {
+            return Err(ModelError::UnsupportedDtype {
+                key: key.to_string(),
+                dtype: format!("{:?} (a learned weight is stored as floats)", t.dtype()),
+            });
+        }
         self.taken.borrow_mut().insert(key.to_string());
         Ok(t.clone())
     }
@@ -86,8 +93,17 @@ impl Weights {
             .count()
     }
 
-    /// Error on keys that no module took (buffers and tied copies excepted).
+    /// Error on keys that no module took (buffers and tied copies excepted), and on position
+    /// buffers that are not integers (upstream stores them as int64).
     pub fn check_all_taken(&self, ignore: &dyn Fn(&str) -> bool) -> Result<()> {
+        for (k, t) in &self.tensors {
+            if k.ends_with("position_ids") && t.dtype().is_float() {
+                return Err(ModelError::UnsupportedDtype {
+                    key: k.clone(),
+                    dtype: format!("{:?} (position ids are stored as integers)", t.dtype()),
+                });
+            }
+        }
         let taken = self.taken.borrow();
         let left: Vec<String> = self
             .tensors

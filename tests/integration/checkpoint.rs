@@ -302,3 +302,36 @@ fn unsupported_dtype_is_an_error() {
         "{e}"
     );
 }
+
+#[test]
+fn integers_where_floats_belong_and_floats_for_positions_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let st = tiny_file(dir.path());
+    let ov = tiny_overrides();
+    // A learned weight stored as int64.
+    let k = "obs_fusion_layer.weight";
+    let ints = dir.path().join("ints.safetensors");
+    rewrite(&st, &ints, |t| {
+        let w = t[&format!("policy.{k}")].to_dtype(DType::I64).unwrap();
+        t.insert(format!("policy.{k}"), w);
+    });
+    let e = checkpoint::load_policy(&ints, &ov).err().unwrap();
+    assert!(
+        matches!(e.inner(), ModelError::UnsupportedDtype { key, .. } if key == k),
+        "{e}"
+    );
+    assert!(e.to_string().contains("ints.safetensors"), "{e}");
+    // Position ids relabelled as floats.
+    let k = "xattn_gpt.position_ids";
+    let floats = dir.path().join("floats.safetensors");
+    rewrite(&st, &floats, |t| {
+        let w = t[&format!("policy.{k}")].to_dtype(DType::F32).unwrap();
+        t.insert(format!("policy.{k}"), w);
+    });
+    let e = checkpoint::load_policy(&floats, &ov).err().unwrap();
+    assert!(
+        matches!(e.inner(), ModelError::UnsupportedDtype { key, .. } if key == k),
+        "{e}"
+    );
+    assert!(e.to_string().contains("floats.safetensors"), "{e}");
+}

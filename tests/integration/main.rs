@@ -8,6 +8,7 @@ mod ci_files;
 mod cli_output;
 mod defense;
 mod env;
+mod fuzz;
 mod golden;
 mod hostile;
 mod layers;
