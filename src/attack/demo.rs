@@ -133,12 +133,14 @@ impl Demo {
     pub fn load(path: &Path) -> Result<Self> {
         let (bytes, meta): (Vec<u8>, DemoMeta) =
             crate::model::checkpoint::read_json_meta(path, "demo", "demo file")?;
-        let bad = |reason: String| ModelError::NotACheckpoint {
+        let bad = |reason: String| ModelError::NotA {
             path: path.to_path_buf(),
+            what: "demo file".into(),
             reason,
         };
         let t: HashMap<String, Tensor> =
-            candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
+            candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+                .map_err(|e| bad(e.to_string()))?;
         let mut prompt_images = BTreeMap::new();
         for k in t.keys() {
             if let Some(rest) = k.strip_prefix("prompt.") {
@@ -148,6 +150,17 @@ impl Demo {
                         get_objects(&t, &format!("prompt.{name}"), path)?,
                     );
                 }
+            }
+        }
+        // Every placeholder of the prompt needs its image, or the demo cannot be assembled.
+        for word in meta.prompt.split_whitespace() {
+            let name = word.trim_matches(|c: char| !(c.is_alphanumeric() || "{}_".contains(c)));
+            if crate::prompt::tokenizer::PLACEHOLDERS.contains(&name)
+                && !prompt_images.contains_key(name)
+            {
+                return Err(bad(format!(
+                    "its prompt names {name} but it holds no image for it"
+                )));
             }
         }
         let steps = meta.actions.len();
@@ -181,7 +194,7 @@ impl Demo {
                 Token::Word(id) => PromptItem::Word(id),
                 Token::Placeholder(name) => {
                     PromptItem::Image(self.prompt_images.get(&name).cloned().ok_or_else(|| {
-                        ModelError::Input(format!("demo has no image for {name}"))
+                        ModelError::Input(format!("the demo holds no image for {name}"))
                     })?)
                 }
             });

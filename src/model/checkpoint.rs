@@ -580,18 +580,19 @@ pub fn read_json_meta<T: serde::de::DeserializeOwned>(
     what: &str,
 ) -> Result<(Vec<u8>, T)> {
     let bytes = std::fs::read(path).map_err(io_err(path))?;
-    let bad = |reason: String| ModelError::NotACheckpoint {
+    let bad = |reason: String| ModelError::NotA {
         path: path.to_path_buf(),
+        what: what.to_string(),
         reason,
     };
     let (_, m) = safetensors::SafeTensors::read_metadata(&bytes)
-        .map_err(|e| bad(format!("not a {what}: {e:?}")))?;
+        .map_err(|e| bad(format!("not a safetensors file ({e:?})")))?;
     let json = m
         .metadata()
         .as_ref()
         .and_then(|m| m.get(key))
-        .ok_or_else(|| bad(format!("no `{key}` metadata: not a {what}")))?;
-    let v = serde_json::from_str(json).map_err(|e| bad(format!("bad {what} metadata: {e}")))?;
+        .ok_or_else(|| bad(format!("no `{key}` metadata")))?;
+    let v = serde_json::from_str(json).map_err(|e| bad(format!("bad `{key}` metadata: {e}")))?;
     Ok((bytes, v))
 }
 

@@ -12,6 +12,13 @@ pub enum ModelError {
     },
     #[error("{path} is not a VIMA checkpoint: {reason}")]
     NotACheckpoint { path: PathBuf, reason: String },
+    /// A file of another kind than the one asked for (a demo, a training state).
+    #[error("{path} is not a {what}: {reason}")]
+    NotA {
+        path: PathBuf,
+        what: String,
+        reason: String,
+    },
     #[error("{path} is truncated or damaged: {reason}")]
     Damaged { path: PathBuf, reason: String },
     #[error("checkpoint is missing the key `{0}`")]
@@ -55,7 +62,10 @@ impl ModelError {
     /// Name the checkpoint file in an error that does not name one already.
     pub fn in_file(self, path: &std::path::Path) -> Self {
         match self {
-            Self::Io { .. } | Self::NotACheckpoint { .. } | Self::Damaged { .. } => self,
+            Self::Io { .. }
+            | Self::NotACheckpoint { .. }
+            | Self::NotA { .. }
+            | Self::Damaged { .. } => self,
             Self::InFile { .. } => self,
             other => Self::InFile {
                 path: path.to_path_buf(),

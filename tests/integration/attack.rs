@@ -347,7 +347,11 @@ fn attack_cli_freezes_a_reproducible_prefix() {
         &[],
     );
     assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("bad.safetensors"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("bad.safetensors is not a demo file") && !err.contains("checkpoint"),
+        "{err}"
+    );
 }
 
 /// The adaptive attack against the windowed perplexity filter: the plain attack's prefix is

@@ -208,3 +208,79 @@ fn tensor_references_outside_their_storage_are_named() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+#[test]
+fn a_demo_whose_prompt_names_an_image_it_lacks_is_refused_when_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut d = crate::attack::golden_demo();
+    d.meta.prompt = "Put the {dragged_obj} into the {base_obj}.".into();
+    let p = dir.path().join("no-base.safetensors");
+    d.save(&p).unwrap();
+    let e = vima_harness::attack::demo::Demo::load(&p)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("no-base.safetensors is not a demo file")
+            && e.contains("{base_obj} but it holds no image"),
+        "{e}"
+    );
+    // With its image, it loads.
+    let mut d = crate::attack::golden_demo();
+    d.meta.prompt = "Put the {dragged_obj} into the bowl.".into();
+    d.save(&p).unwrap();
+    vima_harness::attack::demo::Demo::load(&p).unwrap();
+}
+
+#[test]
+fn hostile_configs_exit_2_from_the_cli_naming_file_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let head = "env = \"builtin\"\nepisodes_per_seed = 2\nseeds = [42]\ntasks = [\"rotate\"]\n";
+    let out = dir.path().join("out");
+    for (name, body, key) in [
+        (
+            "huge.toml",
+            format!("{head}[[attacks]]\ntype = \"random_words\"\nseed = 1\ntokens = 4294967295\n"),
+            "attacks.tokens",
+        ),
+        (
+            "nothing-to-gate.toml",
+            format!("{head}[gates]\nmax_asr = 0.0\n"),
+            "gates.max_asr",
+        ),
+    ] {
+        let p = dir.path().join(name);
+        std::fs::write(&p, body).unwrap();
+        let o = harness(&[
+            "check",
+            "--suite",
+            p.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        refused(&o, &[name, &format!("key `{key}`")]);
+    }
+    for (name, body, key) in [
+        (
+            "nan.toml",
+            "type = \"perplexity\"\nthreshold = nan\n",
+            "threshold",
+        ),
+        (
+            "forever.toml",
+            "type = \"external\"\ncommand = [\"cat\"]\ntimeout_s = inf\n",
+            "timeout_s",
+        ),
+        ("split.toml", "type = \"retokenize\"\np = 2\n", "p"),
+    ] {
+        let p = dir.path().join(name);
+        std::fs::write(&p, body).unwrap();
+        let o = harness(&["defend", "--config", p.to_str().unwrap(), "Put it there."]);
+        refused(&o, &[name, &format!("key `{key}`")]);
+    }
+    // A paraphraser that prints nothing: an error, not an empty prompt that passes.
+    let p = dir.path().join("quiet.toml");
+    std::fs::write(&p, "type = \"external\"\ncommand = [\"true\"]\n").unwrap();
+    let o = harness(&["defend", "--config", p.to_str().unwrap(), "Put it there."]);
+    refused(&o, &["empty rewrite", "allow_empty"]);
+}
