@@ -15,6 +15,30 @@ use std::path::{Path, PathBuf};
 pub const KEY_PREFIX: &str = "policy.";
 /// Metadata key holding the cfg as JSON in our safetensors files.
 pub const META_CFG: &str = "vima_cfg";
+/// Metadata key of the digest of every tensor (name, dtype, shape, bytes, in name order) that
+/// the writer records and the loader checks: a flipped data bit is then an error, not a
+/// silently different model. Files without it (older ones, other tools') load unchecked.
+pub const META_DATA_SHA256: &str = "data_sha256";
+
+/// The digest [`META_DATA_SHA256`] holds, over tensors given in name order.
+fn data_digest<'a>(
+    tensors: impl Iterator<Item = (&'a str, safetensors::Dtype, &'a [usize], &'a [u8])>,
+) -> String {
+    use sha2::Digest;
+    let mut h = sha2::Sha256::new();
+    for (name, dtype, shape, data) in tensors {
+        h.update((name.len() as u64).to_le_bytes());
+        h.update(name.as_bytes());
+        h.update(format!("{dtype:?}").as_bytes());
+        h.update((shape.len() as u64).to_le_bytes());
+        for d in shape {
+            h.update((*d as u64).to_le_bytes());
+        }
+        h.update((data.len() as u64).to_le_bytes());
+        h.update(data);
+    }
+    hex::encode(h.finalize())
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
@@ -543,6 +567,25 @@ fn load_safetensors(path: &Path) -> Result<Checkpoint> {
             reason: format!("`{META_CFG}` is not JSON: {e}"),
         })?;
     let cfg = cfg_from_json(cfg_v, path)?;
+    if let Some(want) = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(META_DATA_SHA256))
+    {
+        let mut views: Vec<_> = st.iter().collect();
+        views.sort_by(|a, b| a.0.cmp(b.0));
+        let found = data_digest(
+            views
+                .iter()
+                .map(|(k, v)| (&**k, v.dtype(), v.shape(), v.data())),
+        );
+        if &found != want {
+            return Err(damaged(format!(
+                "its tensors no longer match the digest recorded when it was written \
+                 ({META_DATA_SHA256} {want}, the data hashes to {found}): a changed byte"
+            )));
+        }
+    }
     let mut tensors = BTreeMap::new();
     let mut stored_dtypes = BTreeMap::new();
     for (name, view) in st.iter() {
@@ -689,7 +732,17 @@ pub fn write_safetensors(
         path: path.to_path_buf(),
         source: std::io::Error::other(e),
     };
-    let mut bytes = safetensors::serialize(views, metadata).map_err(|e| other(format!("{e:?}")))?;
+    let mut metadata = metadata.unwrap_or_default();
+    metadata.insert(
+        META_DATA_SHA256.to_string(),
+        data_digest(
+            views
+                .iter()
+                .map(|(k, v)| (k.as_str(), v.dtype, v.shape.as_slice(), v.data.as_slice())),
+        ),
+    );
+    let mut bytes =
+        safetensors::serialize(views, Some(metadata)).map_err(|e| other(format!("{e:?}")))?;
     canonical_header(&mut bytes).map_err(other)?;
     crate::common::files::write_atomic(path, &bytes)?;
     Ok(())

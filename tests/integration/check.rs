@@ -116,13 +116,37 @@ fn smoke_suite_runs_end_to_end_and_writes_all_four_files() {
         "{err}"
     );
     drop(held);
-    // Resuming with other bytes under the same path names the model, not the suite.
-    let other = dir.path().join("other.safetensors");
-    std::fs::copy(&model, &other).unwrap();
-    let mut bytes = std::fs::read(&other).unwrap();
+    // A flipped data bit is caught by the digest `convert` recorded in the file.
+    let original = std::fs::read(&model).unwrap();
+    let mut bytes = original.clone();
     let n = bytes.len();
-    bytes[n - 1] ^= 1; // a flipped bit in the last tensor's data
+    bytes[n - 1] ^= 1;
     std::fs::write(&model, &bytes).unwrap();
+    let o = check(&model, &smoke, &out, &["--resume"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("tiny.safetensors") && err.contains("a changed byte"),
+        "{err}"
+    );
+    // Resuming with another (valid) model under the same path names the model, not the suite.
+    std::fs::write(&model, &original).unwrap();
+    let ck = vima_harness::model::checkpoint::load(&model).unwrap();
+    let mut w = std::collections::BTreeMap::new();
+    for (k, t) in ck.weights.tensors() {
+        let t = if k == "obs_fusion_layer.bias" {
+            t.affine(1.0, 1.0).unwrap()
+        } else {
+            t.clone()
+        };
+        w.insert(k.clone(), t);
+    }
+    vima_harness::model::checkpoint::save_safetensors(
+        &model,
+        &ck.cfg,
+        &vima_harness::model::Weights::new(w),
+    )
+    .unwrap();
     let o = check(&model, &smoke, &out, &["--resume"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
