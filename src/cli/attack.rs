@@ -25,13 +25,13 @@ pub struct AttackArgs {
     #[arg(long)]
     pub steps: Option<usize>,
     /// Candidates scored per GCG step.
-    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..))]
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..=i64::from(crate::common::bounds::MAX_BATCH)))]
     pub batch: u32,
     /// Replacement tokens kept per position.
-    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..))]
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=i64::from(crate::common::bounds::MAX_TOPK)))]
     pub topk: u32,
     /// Positions replaced per candidate.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=200))]
     pub n_replace: u32,
     /// Gradient momentum (default: 1 for mgcg, else 0).
     #[arg(long)]
