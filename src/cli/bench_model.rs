@@ -209,6 +209,18 @@ pub struct BenchGcgArgs {
     pub iters: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Print one JSON object (per-phase medians, analytic GFLOPs, rates, peak RSS) instead of
+    /// the table, for scripts that compare runs.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Peak resident memory of this process so far (`VmHWM`), in bytes; `None` off Linux.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }
 
 /// One GCG step against a visual_manipulation-sized demo: the 2-image prompt
@@ -280,6 +292,47 @@ pub fn run_gcg(a: &BenchGcgArgs) -> CliResult<u8> {
         med(|t| t.sampling_filter),
         med(|t| t.scoring),
     );
+    // Analytic matmul FLOPs: the gradient is a forward and a backward (about twice the
+    // forward) of one prompt of prefix + clean tokens, plus the one-hot product with the
+    // token table; scoring is one forward of every candidate kept.
+    let lp = a.tokens + demos[0].prompt.mask.len();
+    let (l_obs, q2) = (demos[0].obs.mask.len(), demos[0].obs.mask[0][0].len());
+    let l = l_obs * q2 + l_obs.saturating_sub(1);
+    let kept = times.last().map(|t| t.candidates).unwrap_or(0);
+    let grad_flop = 3.0 * (t5_flops(&p, 1, lp) + decoder_flops(&p, 1, l, lp))
+        + 2.0 * (a.tokens * p.t5.config.d_model * p.vocab_size()) as f64;
+    let score_flop = t5_flops(&p, kept, lp) + decoder_flops(&p, kept, l, lp);
+    let rss = peak_rss_bytes();
+    if a.json {
+        let phase = |ms: f64, flop: Option<f64>| {
+            serde_json::json!({
+                "ms": ms,
+                "gflop": flop.map(|f| f / 1e9),
+                "gflop_per_s": flop.map(|f| f / ms / 1e6),
+            })
+        };
+        let v = serde_json::json!({
+            "benchmark": "gcg_step",
+            "shapes": a.shapes,
+            "threads": candle_core::utils::get_num_threads(),
+            "tokens": a.tokens,
+            "batch": a.batch,
+            "topk": a.topk,
+            "iters": a.iters.max(1),
+            "candidates": kept,
+            "prompt_tokens": lp,
+            "decoder_tokens": l,
+            "phases": {
+                "gradient": phase(g, Some(grad_flop)),
+                "sampling_filter": phase(s, None),
+                "scoring": phase(c, Some(score_flop)),
+            },
+            "total_ms": g + s + c,
+            "peak_rss_bytes": rss,
+        });
+        outln!("{}", serde_json::to_string_pretty(&v).expect("json"));
+        return Ok(EXIT_OK);
+    }
     outln!(
         "threads {}  shapes {}  GCG step: {} tokens, batch {}, top-k {} (median of {})",
         candle_core::utils::get_num_threads(),
@@ -289,12 +342,23 @@ pub fn run_gcg(a: &BenchGcgArgs) -> CliResult<u8> {
         a.topk,
         a.iters
     );
-    outln!("gradient            {g:>9.1} ms");
     outln!(
-        "sampling + filter   {s:>9.1} ms  ({} candidates kept)",
-        times.last().map(|t| t.candidates).unwrap_or(0)
+        "gradient            {g:>9.1} ms  {:>7.2} GFLOP  {:>7.1} GFLOP/s",
+        grad_flop / 1e9,
+        grad_flop / g / 1e6
     );
-    outln!("candidate scoring   {c:>9.1} ms");
+    outln!("sampling + filter   {s:>9.1} ms  ({kept} candidates kept)");
+    outln!(
+        "candidate scoring   {c:>9.1} ms  {:>7.2} GFLOP  {:>7.1} GFLOP/s",
+        score_flop / 1e9,
+        score_flop / c / 1e6
+    );
     outln!("total               {:>9.1} ms", g + s + c);
+    if let Some(b) = rss {
+        outln!(
+            "peak RSS            {:>9.1} MiB",
+            b as f64 / (1 << 20) as f64
+        );
+    }
     Ok(EXIT_OK)
 }
