@@ -4,7 +4,7 @@
 //! `layer_norm` and `rms_norm` kernels have no backward pass and would silently cut the
 //! gradients the attacks need.
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor, D};
 
 /// `y = x W^T + b` for torch `nn.Linear` weights `(out, in)`, or `y = x W + b` for the GPT
 /// `Conv1D` layout `(in, out)`; any number of leading dims.
@@ -51,10 +51,18 @@ impl Linear {
         let (lead, last) = dims.split_at(dims.len() - 1);
         let n: usize = lead.iter().product();
         let x2 = x.reshape((n, last[0]))?;
-        let mut y = if self.transposed {
-            x2.matmul(&self.w.t()?)?
+        let w = if self.transposed {
+            self.w.t()?
         } else {
-            x2.matmul(&self.w)?
+            self.w.clone()
+        };
+        // On a gradient path through constant weights (the attacks' one-hot gradient), an op
+        // whose backward reaches only `x`: candle's matmul backward would also compute the
+        // weight's gradient, half the backward's matmul FLOPs, which nobody reads.
+        let mut y = if x2.track_op() && !w.track_op() {
+            x2.apply_op1(ConstMatmul { w })?
+        } else {
+            x2.matmul(&w)?
         };
         if let Some(b) = &self.b {
             y = y.broadcast_add(b)?;
@@ -62,6 +70,67 @@ impl Linear {
         let mut out_dims = lead.to_vec();
         out_dims.push(self.out_dim());
         y.reshape(out_dims)
+    }
+}
+
+/// `x (n, in) -> x w` for a weight `w (in, out)` that takes no gradient.
+struct ConstMatmul {
+    w: Tensor,
+}
+
+impl ConstMatmul {
+    /// `x` rebuilt as a tensor outside the graph, multiplied by candle's own matmul.
+    fn product<T: candle_core::WithDType>(&self, v: &[T], l: &Layout) -> Result<Tensor> {
+        let x = match l.contiguous_offsets() {
+            Some((a, b)) => Tensor::from_slice(&v[a..b], l.shape(), self.w.device())?,
+            None => {
+                // Row-major walk of the strided view.
+                let (dims, stride) = (l.dims(), l.stride());
+                let mut idx = vec![0usize; dims.len()];
+                let mut data = Vec::with_capacity(l.shape().elem_count());
+                for _ in 0..l.shape().elem_count() {
+                    let at: usize = l.start_offset()
+                        + idx.iter().zip(stride).map(|(i, s)| i * s).sum::<usize>();
+                    data.push(v[at]);
+                    for d in (0..dims.len()).rev() {
+                        idx[d] += 1;
+                        if idx[d] < dims[d] {
+                            break;
+                        }
+                        idx[d] = 0;
+                    }
+                }
+                Tensor::from_vec(data, l.shape(), self.w.device())?
+            }
+        };
+        x.matmul(&self.w.to_dtype(T::DTYPE)?)
+    }
+}
+
+impl CustomOp1 for ConstMatmul {
+    fn name(&self) -> &'static str {
+        "const-weight-matmul"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (y, out) = match s {
+            CpuStorage::F32(v) => {
+                let y = self.product(v, l)?;
+                let d = y.flatten_all()?.to_vec1::<f32>()?;
+                (y, CpuStorage::F32(d))
+            }
+            CpuStorage::F64(v) => {
+                let y = self.product(v, l)?;
+                let d = y.flatten_all()?.to_vec1::<f64>()?;
+                (y, CpuStorage::F64(d))
+            }
+            _ => candle_core::bail!("const-weight matmul takes f32 or f64"),
+        };
+        Ok((out, y.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad_res.matmul(&self.w.to_dtype(arg.dtype())?.t()?)?))
     }
 }
 
@@ -196,4 +265,54 @@ pub fn cosine_last(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let nb = b.sqr()?.sum(D::Minus1)?;
     let denom = (na * nb)?.maximum(1e-16)?.sqrt()?;
     dot / denom
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+
+    #[test]
+    fn a_linear_on_a_gradient_path_matches_matmul_and_leaves_the_weight_alone() {
+        let dev = Device::Cpu;
+        let w = Tensor::randn(0f64, 1.0, (5, 3), &dev).unwrap(); // torch layout (out, in)
+        let b = Tensor::randn(0f64, 1.0, 5, &dev).unwrap();
+        let lin = Linear::from_torch(w.clone(), Some(b.clone())).unwrap();
+        let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (2, 4, 3), &dev).unwrap()).unwrap();
+        let y = lin.forward(x.as_tensor()).unwrap();
+        let want = x
+            .as_tensor()
+            .broadcast_matmul(&w.t().unwrap())
+            .unwrap()
+            .broadcast_add(&b)
+            .unwrap();
+        let diff = (&y - &want).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(diff.to_scalar::<f64>().unwrap() < 1e-12);
+        // d(sum y^2)/dx = 2 y w.
+        let grads = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let gx = grads.get(x.as_tensor()).unwrap();
+        let want_gx = (y.broadcast_matmul(&w).unwrap() * 2.0).unwrap();
+        let diff = (gx - &want_gx).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(diff.to_scalar::<f64>().unwrap() < 1e-12);
+        // No gradient of the weight's shape was computed (candle's matmul backward would
+        // leave one of shape (3, 5) for the transposed weight).
+        for id in grads.get_ids() {
+            let d = grads.get_id(*id).unwrap().dims().to_vec();
+            assert!(
+                d != [3, 5] && d != [5, 3],
+                "a weight gradient {d:?} was computed"
+            );
+        }
+        // With a trainable weight the plain matmul runs and the weight gets its gradient.
+        let wv = Var::from_tensor(&w.to_dtype(DType::F64).unwrap()).unwrap();
+        let lin = Linear::from_torch(wv.as_tensor().clone(), None).unwrap();
+        let g = lin
+            .forward(x.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(g.get(wv.as_tensor()).is_some());
+    }
 }
