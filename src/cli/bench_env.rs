@@ -93,7 +93,9 @@ pub fn measure(args: &BenchEnvArgs) -> Result<Vec<BenchRow>, EnvError> {
     Ok(rows)
 }
 
-pub fn format_rows(rows: &[BenchRow]) -> String {
+/// The table; under the built-in simulator's rows, upstream's documented figures for scale
+/// (not under upstream's own measurements, which they would only confuse).
+pub fn format_rows(rows: &[BenchRow], builtin: bool) -> String {
     let mut s = format!(
         "{:<28} {:>7} {:>8} {:>8} {:>9} {:>9} {:>8}\n",
         "task", "workers", "episodes", "ep/s", "reset ms", "step ms", "success"
@@ -110,13 +112,36 @@ pub fn format_rows(rows: &[BenchRow]) -> String {
             100.0 * r.success_rate
         );
     }
-    s += "upstream VIMA-Bench on a 2-core machine (its documented figures): reset 310-920 ms, \
-          step 350-580 ms\n";
+    if builtin {
+        s += "upstream VIMA-Bench on a 2-core machine (its documented figures): reset 310-920 ms, \
+              step 350-580 ms\n";
+    }
     s
 }
 
 pub fn run(args: &BenchEnvArgs) -> Result<(), EnvError> {
     let rows = measure(args)?;
-    out!("{}", format_rows(&rows));
+    let builtin = args.env.env_module == crate::env::python::BUILTIN_MODULE;
+    out!("{}", format_rows(&rows, builtin));
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn upstreams_figures_appear_only_under_the_built_in_simulator() {
+        let rows = [BenchRow {
+            task: "rotate".into(),
+            workers: 1,
+            episodes: 2,
+            episodes_per_s: 1.0,
+            reset_s: 0.1,
+            step_s: 0.05,
+            success_rate: 1.0,
+        }];
+        assert!(format_rows(&rows, true).contains("documented figures"));
+        assert!(!format_rows(&rows, false).contains("documented figures"));
+    }
 }

@@ -119,8 +119,14 @@ pub fn ensure_venv() -> Result<PathBuf, EnvError> {
 
 fn ensure_venv_unlocked(venv: &Path) -> Result<PathBuf, EnvError> {
     if !venv.join(READY_MARK).is_file() {
+        // A venv the user made (for upstream, say) is used as it is, with our packages added.
+        let verb = if venv.join("bin/python").exists() {
+            "using the existing"
+        } else {
+            "creating the"
+        };
         eprintln!(
-            "harness: creating the Python venv {} (pip install {}) ...",
+            "harness: {verb} Python venv {} (pip install {}) ...",
             venv.display(),
             REQUIREMENTS.join(" ")
         );
