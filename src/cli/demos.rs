@@ -40,6 +40,7 @@ pub struct DemosArgs {
 pub fn run(args: &DemosArgs) -> Result<(), EnvError> {
     let tasks = parse_tasks(&args.tasks)?;
     let cfg = super::pool_config(args.workers, args.timeout_s, &args.env)?;
+    cfg.module.supports(None, Some(args.pick), false)?;
     let s = record(&tasks, args.episodes, args.seed, args.pick, &args.out, cfg)?;
     if s.run == 0 {
         return Ok(());

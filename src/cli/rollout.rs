@@ -81,6 +81,8 @@ pub fn rollout(args: &RolloutArgs, cfg: PoolConfig) -> Result<RunReport, EnvErro
             "--blind is for oracle policies: the VIMA policy reads the images".into(),
         ));
     }
+    cfg.module
+        .supports(Some(args.policy), None, args.oracle_targets)?;
     make_policy(args.policy, &spec)?;
     let tasks = parse_tasks(&args.tasks)?;
     let mut jobs = make_jobs(&tasks, args.episodes, args.seed, args.policy);

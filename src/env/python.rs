@@ -33,6 +33,56 @@ pub struct EnvModule {
     pub py_path: Vec<PathBuf>,
 }
 
+impl EnvModule {
+    /// The built-in simulator, which alone has the oracle's pick rules and targets.
+    pub fn is_builtin(&self) -> bool {
+        self.module == BUILTIN_MODULE
+    }
+
+    /// Refuse, before any episode, the oracle variants and pick rules that only the built-in
+    /// simulator has (upstream's oracle takes no pick rule and crashes on one), saying what
+    /// works upstream instead.
+    pub fn supports(
+        &self,
+        policy: Option<super::PolicyKind>,
+        pick: Option<super::PickRule>,
+        oracle_targets: bool,
+    ) -> Result<(), EnvError> {
+        use super::{PickRule, PolicyKind};
+        if self.is_builtin() {
+            return Ok(());
+        }
+        let m = &self.module;
+        if let Some(
+            p @ (PolicyKind::OracleCentral | PolicyKind::OracleCanonical | PolicyKind::OracleAxis),
+        ) = policy
+        {
+            return Err(EnvError::Policy(format!(
+                "--policy {} needs the built-in simulator's pick rules, which `{m}` lacks: use \
+                 --policy oracle (the benchmark's own oracle) with --env-module {m}",
+                serde_json::to_value(p)
+                    .ok()
+                    .and_then(|v| v.as_str().map(str::to_string))
+                    .unwrap_or_default()
+            )));
+        }
+        if let Some(r) = pick.filter(|r| *r != PickRule::Uniform) {
+            return Err(EnvError::Policy(format!(
+                "--pick {} needs the built-in simulator; `{m}`'s oracle picks a uniform point: \
+                 use --pick uniform with --env-module {m}",
+                format!("{r:?}").to_lowercase()
+            )));
+        }
+        if oracle_targets {
+            return Err(EnvError::Policy(format!(
+                "--oracle-targets asks the built-in simulator's central-pick oracle at every \
+                 state, which `{m}` lacks"
+            )));
+        }
+        Ok(())
+    }
+}
+
 impl Default for EnvModule {
     fn default() -> Self {
         Self {

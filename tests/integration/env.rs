@@ -726,3 +726,61 @@ fn the_simulators_python_tests_pass() {
     assert!(o.status.success(), "{err}");
     assert!(err.contains("\nOK"), "{err}");
 }
+
+#[test]
+fn built_in_only_oracle_modes_are_refused_up_front_with_what_works_upstream() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |args: &[&str]| {
+        std::process::Command::new(EXE)
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let o = run(&[
+        "rollout",
+        "--tasks",
+        "rotate",
+        "--episodes",
+        "1",
+        "--policy",
+        "oracle-central",
+        "--env-module",
+        "vima_bench",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("--policy oracle-central") && err.contains("use --policy oracle"),
+        "{err}"
+    );
+    // `demos` defaults to --pick central.
+    let out = dir.path().join("d");
+    let o = run(&[
+        "demos",
+        "--tasks",
+        "rotate",
+        "--episodes",
+        "1",
+        "--env-module",
+        "vima_bench",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("use --pick uniform"), "{err}");
+    let o = run(&[
+        "rollout",
+        "--tasks",
+        "rotate",
+        "--episodes",
+        "1",
+        "--policy",
+        "oracle",
+        "--oracle-targets",
+        "--env-module",
+        "vima_bench",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--oracle-targets"));
+}
