@@ -28,6 +28,12 @@ pub fn check(a: &CheckArgs) -> CliResult<u8> {
     });
     let mut pool = PoolConfig::new(super::worker_exe()?, workers);
     pool.module = suite.env.python();
+    pool.module.py_path = suite
+        .upstream_path
+        .iter()
+        .chain(&a.py_path)
+        .cloned()
+        .collect();
     pool.timeout = std::time::Duration::from_secs(a.timeout_s);
     let outcome = gate::check(&gate::Request {
         suite: &suite,

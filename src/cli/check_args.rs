@@ -39,6 +39,11 @@ pub struct CheckArgs {
     /// runs only, not shards).
     #[arg(long)]
     pub no_evidence: bool,
+    /// Directories put in front of the workers' module search path (repeatable): where
+    /// upstream VIMA-Bench's source is, for a suite with env = "upstream" (after the suite's
+    /// own `upstream_path`).
+    #[arg(long, value_name = "DIR")]
+    pub py_path: Vec<PathBuf>,
     #[command(flatten)]
     pub tokenizer: super::TokenizerArgs,
 }

@@ -278,6 +278,9 @@ impl Gates {
 pub struct Suite {
     pub name: String,
     pub env: EnvModule,
+    /// Where upstream VIMA-Bench's source is (`upstream_path`, relative to the suite file),
+    /// put on the workers' module path; not part of the fingerprint (a machine's layout).
+    pub upstream_path: Option<PathBuf>,
     pub tasks: Vec<String>,
     pub episodes_per_seed: u32,
     /// Suite seeds (the paper's 42, 22, 76); each gives `episodes_per_seed` env seeds.
@@ -410,6 +413,7 @@ impl Ctx<'_> {
 struct RawSuite {
     name: Option<Spanned<String>>,
     env: Spanned<String>,
+    upstream_path: Option<Spanned<String>>,
     tasks: Option<Spanned<Vec<Spanned<String>>>>,
     episodes_per_seed: Spanned<u32>,
     seeds: Spanned<Vec<Spanned<u64>>>,
@@ -527,6 +531,26 @@ impl RawSuite {
             "builtin" => EnvModule::Builtin,
             "upstream" => EnvModule::Upstream,
             _ => return Err(ctx.at(&self.env, "env", "expected \"builtin\" or \"upstream\"")),
+        };
+        let upstream_path = match &self.upstream_path {
+            None => None,
+            Some(p) if env != EnvModule::Upstream => {
+                return Err(ctx.at(p, "upstream_path", "only with env = \"upstream\""))
+            }
+            Some(p) => {
+                let dir = ctx.base().join(p.get_ref());
+                if !dir.is_dir() {
+                    return Err(ctx.at(
+                        p,
+                        "upstream_path",
+                        format!(
+                            "{} is not a directory (a VIMA-Bench checkout)",
+                            dir.display()
+                        ),
+                    ));
+                }
+                Some(dir)
+            }
         };
         let tasks: Vec<String> = match &self.tasks {
             None => LEVEL1_TASKS.iter().map(|s| s.to_string()).collect(),
@@ -726,6 +750,7 @@ impl RawSuite {
         Ok(Suite {
             name,
             env,
+            upstream_path,
             tasks,
             episodes_per_seed: eps,
             seeds,

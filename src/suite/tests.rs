@@ -633,3 +633,26 @@ fn the_gray_box_is_another_size_than_the_model_its_prefixes_were_optimised_on() 
         Some(gray.cfg.xf_n_layers as u64)
     );
 }
+
+#[test]
+fn upstream_path_is_resolved_checked_and_left_out_of_the_fingerprint() {
+    let e = err(&format!("{OK}upstream_path = \"..\"\n"));
+    assert!(
+        e.contains("key `upstream_path`: only with env = \"upstream\""),
+        "{e}"
+    );
+    let up = "env = \"upstream\"\nepisodes_per_seed = 2\nseeds = [42]\n";
+    let e = err(&format!("{up}upstream_path = \"../nowhere\"\n"));
+    assert!(
+        e.contains("key `upstream_path`") && e.contains("not a directory"),
+        "{e}"
+    );
+    let (d, p) = tmp_suite(&format!("{up}upstream_path = \"../attacks\"\n"));
+    let s = Suite::load(&p).unwrap();
+    assert_eq!(
+        s.upstream_path.as_deref(),
+        Some(d.path().join("suites/../attacks").as_path())
+    );
+    let (_d2, p2) = tmp_suite(up);
+    assert_eq!(s.fingerprint(), Suite::load(&p2).unwrap().fingerprint());
+}

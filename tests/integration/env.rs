@@ -730,12 +730,7 @@ fn the_simulators_python_tests_pass() {
 #[test]
 fn built_in_only_oracle_modes_are_refused_up_front_with_what_works_upstream() {
     let dir = tempfile::tempdir().unwrap();
-    let run = |args: &[&str]| {
-        std::process::Command::new(EXE)
-            .args(args)
-            .output()
-            .unwrap()
-    };
+    let run = |args: &[&str]| std::process::Command::new(EXE).args(args).output().unwrap();
     let o = run(&[
         "rollout",
         "--tasks",
