@@ -13,11 +13,17 @@ use crate::env::{pool, python, EnvError};
 pub struct WorkerArgs {
     #[command(flatten)]
     pub env: EnvModuleArgs,
+    /// Only check that the env module imports and has `make`, then exit (0, or 2 with why).
+    #[arg(long)]
+    pub probe: bool,
 }
 
 /// Serves jobs from stdin. The protocol gets a private copy of stdout and fd 1 is pointed at
 /// stderr, so stray prints (pybullet's C banner, Python prints) cannot corrupt the stream.
 pub fn run(args: &WorkerArgs) -> Result<(), EnvError> {
+    if args.probe {
+        return python::probe_module(&args.env.module());
+    }
     python::init_python()?;
     let fd: i32 = Python::attach(|py| -> PyResult<i32> {
         let os = py.import("os")?;

@@ -326,6 +326,27 @@ impl Pool {
     pub fn new(cfg: PoolConfig) -> Result<Self, EnvError> {
         // Create the venv once here, so that workers do not race to create it.
         super::python::ensure_venv()?;
+        // Another module than the built-in one may be missing or wrong: find out once, in a
+        // worker process (imports there must not touch this process's interpreter).
+        if !cfg.module.is_builtin() {
+            let mut args = cfg.worker_args();
+            args.push("--probe".into());
+            let o = Command::new(&cfg.exe)
+                .args(&args)
+                .envs(cfg.env.iter().map(|(k, v)| (k, v)))
+                .output()
+                .map_err(|e| EnvError::Worker(format!("spawn {}: {e}", cfg.exe.display())))?;
+            if !o.status.success() {
+                let err = String::from_utf8_lossy(&o.stderr);
+                // The probe's own message, without the prefixes its error display added.
+                let why = err
+                    .lines()
+                    .rev()
+                    .find_map(|l| l.find("env module").map(|i| &l[i..]))
+                    .unwrap_or_else(|| err.trim());
+                return Err(EnvError::Setup(why.trim().to_string()));
+            }
+        }
         let workers = (0..cfg.workers).map(|_| None).collect();
         Ok(Self {
             cfg,

@@ -272,6 +272,55 @@ pub fn init_python() -> Result<(), EnvError> {
     .map_err(EnvError::Setup)
 }
 
+/// Import `module` the way a worker does and check it has what episodes need (`make`; the
+/// oracle is found per env): a wrong `--env-module` or a missing install is then one error
+/// before the run, not one per episode.
+pub fn probe_module(module: &EnvModule) -> Result<(), EnvError> {
+    init_python()?;
+    Python::attach(|py| -> PyResult<Result<(), String>> {
+        let path = py.import("sys")?.getattr("path")?;
+        let path = path.cast::<PyList>()?;
+        for p in &module.py_path {
+            let p = p.to_string_lossy();
+            if !path.contains(p.as_ref())? {
+                path.insert(0, p.as_ref())?;
+            }
+        }
+        let m = match py.import(module.module.as_str()) {
+            Ok(m) => m,
+            Err(e) => return Ok(Err(format!("cannot import it: {e}"))),
+        };
+        if !m.hasattr("make")? {
+            return Ok(Err("it has no `make` (not a VIMA-Bench API)".into()));
+        }
+        Ok(Ok(()))
+    })
+    .map_err(py_err)?
+    .map_err(|why| {
+        EnvError::Setup(format!(
+            "env module `{}` (module path {}): {why}{}",
+            module.module,
+            if module.py_path.is_empty() {
+                "the venv's".to_string()
+            } else {
+                module
+                    .py_path
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+                    + " and the venv's"
+            },
+            if module.module == UPSTREAM_MODULE {
+                "; install upstream VIMA-Bench into the venv, or point --py-path (or a suite's \
+                 upstream_path) at its source"
+            } else {
+                ""
+            }
+        ))
+    })
+}
+
 /// One env of a Python module with the VIMA-Bench API.
 pub struct PyEnv {
     env: Py<PyAny>,

@@ -779,3 +779,59 @@ fn built_in_only_oracle_modes_are_refused_up_front_with_what_works_upstream() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--oracle-targets"));
 }
+
+#[test]
+fn a_wrong_env_module_is_one_error_before_any_episode() {
+    let o = std::process::Command::new(EXE)
+        .args([
+            "rollout",
+            "--tasks",
+            "rotate",
+            "--episodes",
+            "3",
+            "--policy",
+            "oracle",
+            "--env-module",
+            "no_such_simulator",
+        ])
+        .output()
+        .unwrap();
+    let (out, err) = (
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr),
+    );
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert_eq!(
+        err.matches("No module named 'no_such_simulator'").count(),
+        1,
+        "{err}"
+    );
+    assert!(
+        err.contains("env module `no_such_simulator`") && !out.contains("errors"),
+        "{out}{err}"
+    );
+    // The stub upstream module on --py-path passes the probe and runs.
+    let stub = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let o = std::process::Command::new(EXE)
+        .args([
+            "rollout",
+            "--tasks",
+            "rotate",
+            "--episodes",
+            "1",
+            "--policy",
+            "oracle",
+            "--env-module",
+            "vima_bench",
+            "--py-path",
+            stub.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
