@@ -81,7 +81,7 @@ pub fn inspection(path: &std::path::Path, ov: &CfgOverrides) -> CliResult<Inspec
             Format::LightningCkpt => "lightning-ckpt",
             Format::Safetensors => "safetensors",
         },
-        sha256: crate::common::files::sha256_file(path)?,
+        sha256: ck.sha256.clone(),
         cfg: ck.cfg.clone(),
         t5: p.t5.config.clone(),
         vit: p.obj_encoder.vit.config.clone(),

@@ -27,17 +27,29 @@ fn data_digest<'a>(
     use sha2::Digest;
     let mut h = sha2::Sha256::new();
     for (name, dtype, shape, data) in tensors {
-        h.update((name.len() as u64).to_le_bytes());
-        h.update(name.as_bytes());
-        h.update(format!("{dtype:?}").as_bytes());
-        h.update((shape.len() as u64).to_le_bytes());
-        for d in shape {
-            h.update((*d as u64).to_le_bytes());
-        }
-        h.update((data.len() as u64).to_le_bytes());
-        h.update(data);
+        digest_tensor(&mut h, name, dtype, shape, data);
     }
     hex::encode(h.finalize())
+}
+
+/// One tensor's part of [`data_digest`].
+fn digest_tensor(
+    h: &mut sha2::Sha256,
+    name: &str,
+    dtype: safetensors::Dtype,
+    shape: &[usize],
+    data: &[u8],
+) {
+    use sha2::Digest;
+    h.update((name.len() as u64).to_le_bytes());
+    h.update(name.as_bytes());
+    h.update(format!("{dtype:?}").as_bytes());
+    h.update((shape.len() as u64).to_le_bytes());
+    for d in shape {
+        h.update((*d as u64).to_le_bytes());
+    }
+    h.update((data.len() as u64).to_le_bytes());
+    h.update(data);
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -539,18 +551,21 @@ fn st_dtype(d: safetensors::Dtype) -> Option<DType> {
 }
 
 fn load_safetensors(path: &Path) -> Result<Checkpoint> {
-    let file = std::fs::File::open(path).map_err(io_err(path))?;
-    // SAFETY: the map is read-only and dropped before this function returns; a file changed
-    // underneath us would give wrong values, not unsoundness in safe code we hand out, since
-    // every tensor is copied out of the map.
+    use std::os::unix::fs::FileExt;
+    let mut file = std::fs::File::open(path).map_err(io_err(path))?;
+    // The map serves the header and its validation only: tensor data is read with pread into
+    // one transient buffer per tensor, so the file's pages never count in our resident memory
+    // beside the weights (the map touched every page: 2x the weights at 200M).
+    // SAFETY: the map is read-only, only the header is read from it, and it is dropped before
+    // this function returns.
     let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(io_err(path))?;
     let damaged = |reason: String| ModelError::Damaged {
         path: path.to_path_buf(),
         reason,
     };
-    let (_, meta) =
+    let (n, meta) =
         safetensors::SafeTensors::read_metadata(&mmap).map_err(|e| damaged(format!("{e:?}")))?;
-    let st = safetensors::SafeTensors::deserialize(&mmap).map_err(|e| damaged(format!("{e:?}")))?;
+    drop(mmap);
     let cfg_json = meta
         .metadata()
         .as_ref()
@@ -567,44 +582,60 @@ fn load_safetensors(path: &Path) -> Result<Checkpoint> {
             reason: format!("`{META_CFG}` is not JSON: {e}"),
         })?;
     let cfg = cfg_from_json(cfg_v, path)?;
-    if let Some(want) = meta
+    let want = meta
         .metadata()
         .as_ref()
         .and_then(|m| m.get(META_DATA_SHA256))
-    {
-        let mut views: Vec<_> = st.iter().collect();
-        views.sort_by(|a, b| a.0.cmp(b.0));
-        let found = data_digest(
-            views
-                .iter()
-                .map(|(k, v)| (&**k, v.dtype(), v.shape(), v.data())),
-        );
-        if &found != want {
+        .cloned();
+    let mut digest = want.as_ref().map(|_| {
+        use sha2::Digest;
+        sha2::Sha256::new()
+    });
+    let base = (8 + n) as u64;
+    let infos = meta.tensors();
+    let mut names: Vec<&String> = infos.keys().collect();
+    names.sort();
+    let mut tensors = BTreeMap::new();
+    let mut stored_dtypes = BTreeMap::new();
+    for name in names {
+        let info = infos[name];
+        let key = strip_prefix(name);
+        let unused = is_unused_key(&key);
+        if unused && digest.is_none() {
+            continue;
+        }
+        // `read_metadata` checked the offsets against the file and the shapes and dtypes.
+        let (a, b) = info.data_offsets;
+        let mut buf = vec![0u8; b - a];
+        file.read_exact_at(&mut buf, base + a as u64)
+            .map_err(io_err(path))?;
+        if let Some(h) = digest.as_mut() {
+            digest_tensor(h, name, info.dtype, &info.shape, &buf);
+        }
+        if unused {
+            continue;
+        }
+        let dtype = st_dtype(info.dtype).ok_or_else(|| ModelError::UnsupportedDtype {
+            key: key.clone(),
+            dtype: format!("{:?}", info.dtype),
+        })?;
+        *stored_dtypes.entry(format!("{dtype:?}")).or_insert(0) += 1;
+        let t = Tensor::from_raw_buffer(&buf, dtype, &info.shape, &Device::Cpu)?;
+        drop(buf);
+        tensors.insert(key.clone(), normalise(&key, t)?);
+    }
+    if let (Some(want), Some(h)) = (want, digest) {
+        use sha2::Digest;
+        let found = hex::encode(h.finalize());
+        if found != want {
             return Err(damaged(format!(
                 "its tensors no longer match the digest recorded when it was written \
                  ({META_DATA_SHA256} {want}, the data hashes to {found}): a changed byte"
             )));
         }
     }
-    let mut tensors = BTreeMap::new();
-    let mut stored_dtypes = BTreeMap::new();
-    for (name, view) in st.iter() {
-        let key = strip_prefix(name);
-        if is_unused_key(&key) {
-            continue;
-        }
-        let dtype = st_dtype(view.dtype()).ok_or_else(|| ModelError::UnsupportedDtype {
-            key: key.clone(),
-            dtype: format!("{:?}", view.dtype()),
-        })?;
-        *stored_dtypes.entry(format!("{dtype:?}")).or_insert(0) += 1;
-        let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?;
-        tensors.insert(key.clone(), normalise(&key, t)?);
-    }
-    let sha256 = {
-        use sha2::Digest;
-        hex::encode(sha2::Sha256::digest(&mmap[..]))
-    };
+    // The file's digest through the same open file (read, not mapped).
+    let sha256 = sha256_of(&mut file, path)?;
     Ok(Checkpoint {
         cfg,
         weights: Weights::new(tensors),
