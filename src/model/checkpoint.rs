@@ -20,19 +20,7 @@ pub const META_CFG: &str = "vima_cfg";
 /// silently different model. Files without it (older ones, other tools') load unchecked.
 pub const META_DATA_SHA256: &str = "data_sha256";
 
-/// The digest [`META_DATA_SHA256`] holds, over tensors given in name order.
-fn data_digest<'a>(
-    tensors: impl Iterator<Item = (&'a str, safetensors::Dtype, &'a [usize], &'a [u8])>,
-) -> String {
-    use sha2::Digest;
-    let mut h = sha2::Sha256::new();
-    for (name, dtype, shape, data) in tensors {
-        digest_tensor(&mut h, name, dtype, shape, data);
-    }
-    hex::encode(h.finalize())
-}
-
-/// One tensor's part of [`data_digest`].
+/// One tensor's part of the digest [`META_DATA_SHA256`] holds (tensors taken in name order).
 fn digest_tensor(
     h: &mut sha2::Sha256,
     name: &str,
@@ -745,38 +733,114 @@ fn canonical_header(bytes: &mut [u8]) -> std::result::Result<(), String> {
     Ok(())
 }
 
+/// A tensor whose bytes are made when the writer asks for them, so a file is written one
+/// tensor at a time (`convert` at 200M held three copies of the weights otherwise).
+struct LazyView<'a> {
+    t: &'a Tensor,
+    dtype: safetensors::Dtype,
+    shape: Vec<usize>,
+    len: usize,
+}
+
+impl<'a> LazyView<'a> {
+    fn new(t: &'a Tensor) -> Result<Self> {
+        let (dtype, size) = match t.dtype() {
+            DType::F32 => (safetensors::Dtype::F32, 4),
+            DType::I64 => (safetensors::Dtype::I64, 8),
+            DType::U32 => (safetensors::Dtype::U32, 4),
+            DType::U8 => (safetensors::Dtype::U8, 1),
+            other => return Err(ModelError::Input(format!("cannot write dtype {other:?}"))),
+        };
+        Ok(Self {
+            t,
+            dtype,
+            shape: t.dims().to_vec(),
+            len: t.elem_count() * size,
+        })
+    }
+
+    fn bytes(&self) -> Result<Vec<u8>> {
+        Ok(raw_view(self.t)?.data)
+    }
+}
+
+impl safetensors::View for LazyView<'_> {
+    fn dtype(&self) -> safetensors::Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        // The dtype was checked in `new`, and a CPU tensor's values can always be read.
+        std::borrow::Cow::Owned(self.bytes().expect("a checked CPU tensor reads back"))
+    }
+    fn data_len(&self) -> usize {
+        self.len
+    }
+}
+
 /// Write tensors (with their real shapes) and optional metadata to a safetensors file:
-/// byte-identical for equal contents, and atomic (temp file + rename), so a kill never leaves
-/// half a file.
+/// byte-identical for equal contents, atomic (temp file, synced, renamed), so a kill never
+/// leaves half a file, and streamed: one tensor's bytes in memory at a time.
 pub fn write_safetensors(
     path: &Path,
     tensors: &BTreeMap<String, Tensor>,
     metadata: Option<HashMap<String, String>>,
 ) -> Result<()> {
-    let mut views = Vec::with_capacity(tensors.len());
-    for (k, t) in tensors {
-        let mut v = raw_view(t)?;
-        v.shape = t.dims().to_vec();
-        views.push((k.clone(), v));
-    }
     let other = |e: String| ModelError::Io {
         path: path.to_path_buf(),
         source: std::io::Error::other(e),
     };
+    let mut views = Vec::with_capacity(tensors.len());
+    for (k, t) in tensors {
+        views.push((k.clone(), LazyView::new(t)?));
+    }
+    // The data digest first, one tensor at a time, in name order.
+    let digest = {
+        use sha2::Digest;
+        let mut h = sha2::Sha256::new();
+        for (k, v) in &views {
+            digest_tensor(&mut h, k, v.dtype, &v.shape, &v.bytes()?);
+        }
+        hex::encode(h.finalize())
+    };
     let mut metadata = metadata.unwrap_or_default();
-    metadata.insert(
-        META_DATA_SHA256.to_string(),
-        data_digest(
-            views
-                .iter()
-                .map(|(k, v)| (k.as_str(), v.dtype, v.shape.as_slice(), v.data.as_slice())),
-        ),
-    );
-    let mut bytes =
-        safetensors::serialize(views, Some(metadata)).map_err(|e| other(format!("{e:?}")))?;
-    canonical_header(&mut bytes).map_err(other)?;
-    crate::common::files::write_atomic(path, &bytes)?;
-    Ok(())
+    metadata.insert(META_DATA_SHA256.to_string(), digest);
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = std::path::PathBuf::from(tmp);
+    let written = (|| -> Result<()> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+        }
+        safetensors::serialize_to_file(views, Some(metadata), &tmp)
+            .map_err(|e| other(format!("{e:?}")))?;
+        // The writer emits the metadata map in hash order: sort the header in place (same
+        // length), so equal contents give equal bytes.
+        use std::io::{Seek, Write};
+        let mut f = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(&tmp)
+            .map_err(io_err(&tmp))?;
+        let mut len = [0u8; 8];
+        f.read_exact(&mut len).map_err(io_err(&tmp))?;
+        let n = u64::from_le_bytes(len) as usize;
+        let mut head = vec![0u8; 8 + n];
+        head[..8].copy_from_slice(&len);
+        f.read_exact(&mut head[8..]).map_err(io_err(&tmp))?;
+        canonical_header(&mut head).map_err(other)?;
+        f.seek(std::io::SeekFrom::Start(0)).map_err(io_err(&tmp))?;
+        f.write_all(&head).map_err(io_err(&tmp))?;
+        f.sync_all().map_err(io_err(&tmp))?;
+        std::fs::rename(&tmp, path).map_err(io_err(path))?;
+        Ok(())
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
 }
 
 /// Save a checkpoint as safetensors in the upstream key layout (`policy.` prefix), cfg in the
