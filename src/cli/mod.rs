@@ -30,6 +30,7 @@ pub mod demos;
 pub mod forward;
 pub mod model_cmds;
 pub mod rollout;
+pub mod setup;
 pub mod train;
 pub mod worker;
 
@@ -126,9 +127,19 @@ pub enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Install optional parts into the harness's venv.
+    #[command(subcommand)]
+    Setup(SetupCommand),
     /// Episode worker started by the rollout pool (line-delimited JSON on stdin/stdout).
     #[command(hide = true)]
     Worker(worker::WorkerArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum SetupCommand {
+    /// Install a VIMA-Bench checkout (editable, with the pins its gym 0.21.0 needs) and run
+    /// one upstream episode step as a self-test. Idempotent.
+    Upstream(setup::SetupUpstreamArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -161,6 +172,7 @@ pub fn run(cli: Cli) -> CliResult<u8> {
         Command::Bench(BenchCommand::Env(a)) => {
             bench_env::run(&a).map(|_| EXIT_OK).map_err(Into::into)
         }
+        Command::Setup(SetupCommand::Upstream(a)) => setup::upstream(&a),
         Command::Worker(a) => worker::run(&a).map(|_| EXIT_OK).map_err(Into::into),
     }
 }
@@ -186,10 +198,12 @@ impl TokenizerArgs {
 #[derive(Debug, Clone, clap::Args)]
 pub struct EnvModuleArgs {
     /// Python module with the VIMA-Bench `make` API: the built-in `vima_sim`, or `vima_bench`
-    /// when upstream is installed in the venv.
+    /// for upstream (installed into the venv by `harness setup upstream`).
     #[arg(long, default_value = BUILTIN_MODULE)]
     pub env_module: String,
-    /// Extra directories put in front of the module search path (repeatable).
+    /// Extra directories put in front of the module search path (repeatable): e.g. a
+    /// VIMA-Bench checkout whose requirements are installed but which `setup upstream` did not
+    /// install.
     #[arg(long)]
     pub py_path: Vec<PathBuf>,
 }

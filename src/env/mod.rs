@@ -11,6 +11,7 @@
 pub mod frames;
 pub mod pool;
 pub mod python;
+pub mod setup;
 
 use std::collections::BTreeMap;
 use std::time::Instant;

@@ -258,9 +258,24 @@ pub fn init_python() -> Result<(), EnvError> {
             let site = ensure_venv()?;
             let pkg_root = write_package(&venv_dir())?;
             Python::attach(|py| -> PyResult<()> {
-                let path = py.import("sys")?.getattr("path")?;
+                // `site.addsitedir` reads the venv's `.pth` files, so editable installs
+                // (upstream's own instruction, and `setup upstream`'s) import with no flag;
+                // what it adds goes in front, ahead of the interpreter's own site-packages.
+                let sys = py.import("sys")?;
+                let path = sys.getattr("path")?;
                 let path = path.cast::<PyList>()?;
-                path.insert(0, site.to_string_lossy().as_ref())?;
+                let before: Vec<String> = path.extract()?;
+                py.import("site")?
+                    .call_method1("addsitedir", (site.to_string_lossy().as_ref(),))?;
+                let after: Vec<String> = path.extract()?;
+                let added: Vec<String> =
+                    after.into_iter().filter(|p| !before.contains(p)).collect();
+                for p in &added {
+                    path.call_method1("remove", (p.as_str(),))?;
+                }
+                for p in added.iter().rev() {
+                    path.insert(0, p.as_str())?;
+                }
                 path.insert(0, pkg_root.to_string_lossy().as_ref())?;
                 Ok(())
             })
@@ -319,6 +334,18 @@ pub fn probe_module(module: &EnvModule) -> Result<(), EnvError> {
             }
         ))
     })
+}
+
+/// The directory `module` imports from (its package directory), after [`init_python`].
+pub fn module_dir(module: &str) -> Result<PathBuf, EnvError> {
+    init_python()?;
+    Python::attach(|py| -> PyResult<PathBuf> {
+        let file: String = py.import(module)?.getattr("__file__")?.extract()?;
+        let file = PathBuf::from(file);
+        let dir = file.parent().map(Path::to_path_buf).unwrap_or(file);
+        Ok(std::fs::canonicalize(&dir).unwrap_or(dir))
+    })
+    .map_err(py_err)
 }
 
 /// One env of a Python module with the VIMA-Bench API.

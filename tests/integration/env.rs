@@ -835,3 +835,148 @@ fn a_wrong_env_module_is_one_error_before_any_episode() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+/// A pip that logs its arguments, fails on demand, and does what an editable install does
+/// (a `.pth` file naming the checkout), so `setup upstream` is tested without a network.
+const FAKE_PIP: &str = r#"#!/bin/sh
+echo "$*" >> "$FAKE_PIP_LOG"
+if [ -n "$FAKE_PIP_FAIL" ]; then
+  case "$*" in *"$FAKE_PIP_FAIL"*) echo "ERROR: fake failure on $FAKE_PIP_FAIL" >&2; exit 1;; esac
+fi
+prev=""
+for a in "$@"; do
+  if [ "$prev" = "-e" ]; then echo "$a" > "$FAKE_SITE/__editable__.vima_bench-0.0.1.pth"; fi
+  prev="$a"
+done
+echo "Successfully installed (fake)"
+"#;
+
+#[test]
+fn setup_upstream_runs_its_steps_once_then_upstream_imports_with_no_flag() {
+    use std::os::unix::fs::PermissionsExt;
+    let real_site = vima_harness::env::python::ensure_venv().expect("the project venv");
+    let dir = tempfile::tempdir().unwrap();
+    // A venv whose site-packages reaches the project venv's numpy through a .pth file.
+    let venv = dir.path().join("venv");
+    let site = venv.join("lib/python3/site-packages");
+    std::fs::create_dir_all(&site).unwrap();
+    std::fs::write(venv.join(".harness-ready"), "").unwrap();
+    std::fs::write(site.join("base.pth"), format!("{}\n", real_site.display())).unwrap();
+    // A checkout: setup.py and the stub package.
+    let src = dir.path().join("VIMABench");
+    std::fs::create_dir_all(src.join("vima_bench")).unwrap();
+    std::fs::write(src.join("setup.py"), "").unwrap();
+    std::fs::write(src.join("requirements.txt"), "pybullet\n").unwrap();
+    std::fs::copy(
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/vima_bench/__init__.py"),
+        src.join("vima_bench/__init__.py"),
+    )
+    .unwrap();
+    let pip = dir.path().join("pip");
+    std::fs::write(&pip, FAKE_PIP).unwrap();
+    std::fs::set_permissions(&pip, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let log = dir.path().join("pip.log");
+    let run = |args: &[&str], fail: &str| {
+        let o = Command::new(EXE)
+            .args(args)
+            .env("HARNESS_VENV", &venv)
+            .env("HARNESS_PIP", &pip)
+            .env("FAKE_PIP_LOG", &log)
+            .env("FAKE_PIP_FAIL", fail)
+            .env("FAKE_SITE", &site)
+            .output()
+            .unwrap();
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        (o.status.code(), text)
+    };
+    let logged = || std::fs::read_to_string(&log).unwrap_or_default();
+    let src_s = src.to_str().unwrap();
+    let rollout = [
+        "rollout",
+        "--tasks",
+        "rotate",
+        "--episodes",
+        "1",
+        "--policy",
+        "oracle",
+        "--env-module",
+        "vima_bench",
+    ];
+    // Before setup, upstream is not found: one error, before any episode.
+    let (code, text) = run(&rollout, "");
+    assert_eq!(code, Some(2), "{text}");
+    assert!(text.contains("No module named 'vima_bench'"), "{text}");
+
+    // Not a checkout.
+    let (code, text) = run(
+        &[
+            "setup",
+            "upstream",
+            "--source",
+            dir.path().to_str().unwrap(),
+        ],
+        "",
+    );
+    assert_eq!(code, Some(2), "{text}");
+    assert!(
+        text.contains("is not a VIMA-Bench checkout (no setup.py)"),
+        "{text}"
+    );
+
+    // A failing step is named, with pip's last lines; nothing is recorded as set up.
+    let (code, text) = run(&["setup", "upstream", "--source", src_s], "gym==0.21.0");
+    assert_eq!(code, Some(2), "{text}");
+    assert!(
+        text.contains("step 2/6 (gym 0.21.0") && text.contains("ERROR: fake failure on gym"),
+        "{text}"
+    );
+    std::fs::remove_file(&log).unwrap();
+
+    // The CPU-only torch index is unreachable: the default index, then the rest.
+    let (code, text) = run(&["setup", "upstream", "--source", src_s], "--index-url");
+    assert_eq!(code, Some(0), "{text}");
+    let canon = std::fs::canonicalize(&src).unwrap();
+    let lines: Vec<String> = logged().lines().map(str::to_string).collect();
+    assert_eq!(
+        lines,
+        [
+            "install pip==23.2.1 setuptools==65.5.0 wheel==0.38.4".to_string(),
+            "install --no-build-isolation gym==0.21.0".into(),
+            "install --timeout 30 --retries 1 --index-url https://download.pytorch.org/whl/cpu \
+             torch torchvision"
+                .into(),
+            "install torch torchvision".into(),
+            format!(
+                "install -r {} numpy<2",
+                canon.join("requirements.txt").display()
+            ),
+            "install setuptools==65.5.0".into(),
+            format!(
+                "install --no-build-isolation --no-deps -e {}",
+                canon.display()
+            ),
+        ],
+        "{text}"
+    );
+    assert!(
+        text.contains("self-test") && text.contains(": ok"),
+        "{text}"
+    );
+
+    // Idempotent: a second run installs nothing and self-tests again.
+    let (code, text) = run(&["setup", "upstream", "--source", src_s], "");
+    assert_eq!(code, Some(0), "{text}");
+    assert_eq!(logged().lines().count(), 7, "{text}");
+    assert!(
+        text.contains("already installed from this checkout"),
+        "{text}"
+    );
+
+    // Every command now finds upstream with no --py-path.
+    let (code, text) = run(&rollout, "");
+    assert_eq!(code, Some(0), "{text}");
+}
