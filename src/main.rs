@@ -9,6 +9,16 @@ fn main() -> ExitCode {
         let n = std::thread::available_parallelism().map_or(1, |n| n.get());
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
+    // glibc serves blocks above its mmap threshold (at most 32 MiB) with a fresh mapping and
+    // unmaps them on free, so every large activation of a batched forward (the GCG candidates'
+    // MLP hidden states are about 50 MB) was page-faulted in and zeroed again on each op. Keep
+    // blocks up to 512 MiB in the heap, where freed ones are reused, and return the heap's free
+    // top to the system only past 512 MiB.
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 512 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+    }
     let args = Cli::parse();
     match cli::run(args).map_err(anyhow::Error::from) {
         Ok(code) => ExitCode::from(code),

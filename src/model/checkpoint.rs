@@ -377,7 +377,7 @@ fn storage_dtype(class: &str) -> Option<(DType, usize)> {
 fn tensor_from_storage(r: &TensorRef, bytes: &[u8]) -> std::result::Result<Tensor, String> {
     let (dtype, el) = storage_dtype(&r.storage).ok_or("unsupported storage type")?;
     let have = bytes.len() / el;
-    if bytes.len() % el != 0 || have < r.numel {
+    if !bytes.len().is_multiple_of(el) || have < r.numel {
         return Err(format!(
             "its storage has {} bytes, fewer than {} {}-byte elements",
             bytes.len(),

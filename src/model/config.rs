@@ -25,7 +25,7 @@ impl Cfg {
     pub fn vit_heads_for(&self, width: usize) -> Result<usize> {
         let h = match self.vit_heads {
             Some(h) => h,
-            None if width % UPSTREAM_VIT_HEADS == 0 => UPSTREAM_VIT_HEADS,
+            None if width.is_multiple_of(UPSTREAM_VIT_HEADS) => UPSTREAM_VIT_HEADS,
             None => {
                 return Err(ModelError::Config(format!(
                     "the ViT is {width} wide, which upstream's 24 heads do not divide; \
@@ -33,7 +33,7 @@ impl Cfg {
                 )))
             }
         };
-        if h == 0 || width % h != 0 {
+        if h == 0 || !width.is_multiple_of(h) {
             return Err(ModelError::Config(format!(
                 "vit_heads = {h} does not divide the ViT width {width}"
             )));
@@ -47,7 +47,7 @@ impl Cfg {
             ("sattn_n_heads", self.sattn_n_heads),
             ("xattn_n_heads", self.xattn_n_heads),
         ] {
-            if h == 0 || e % h != 0 {
+            if h == 0 || !e.is_multiple_of(h) {
                 return Err(ModelError::Config(format!(
                     "{name} = {h} does not divide embed_dim = {e}"
                 )));

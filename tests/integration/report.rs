@@ -15,7 +15,7 @@ fn run(key: &EpisodeKey) -> EpisodeRecord {
     EpisodeRecord {
         key: key.clone(),
         success: if key.attack == "clean" {
-            slot % 2 == 0
+            slot.is_multiple_of(2)
         } else {
             slot == 0
         },
