@@ -179,6 +179,51 @@ fn every_method_lowers_its_loss() {
 }
 
 #[test]
+fn a_gd_epoch_that_projects_to_no_valid_prefix_keeps_the_prefix_and_goes_on() {
+    let s = Setup::new();
+    let pb = s.problem();
+    let mut cfg = small(Method::Gd);
+    cfg.lr = 0.05;
+    let mut st = optimize::initial_state(&pb, &cfg).unwrap();
+    let before = st.clone();
+    // A clean prompt whose ids are not its text's: no prefix re-tokenises before it, so every
+    // projection fails, as one epoch of a 3000-epoch run on the testbed did.
+    let mut bad = s.prompts.clone();
+    let first = bad[0].1[0];
+    bad[0].1.push(first);
+    let bad_pb = Problem {
+        prompts: &bad,
+        ..s.problem()
+    };
+    let emb = s.policy.embed_words(&st.current).unwrap();
+    assert!(optimize::project(&bad_pb, &emb).unwrap().is_none());
+    for epoch in 1..=3 {
+        optimize::gd_step(&bad_pb, &cfg, &mut st).unwrap();
+        assert_eq!(st.step, epoch);
+        assert_eq!(st.current, before.current, "the discrete prefix stays put");
+        assert_eq!(st.current_loss, before.current_loss);
+        assert_eq!(st.losses, vec![before.current_loss; epoch]);
+    }
+    let moved = st.buffer.iter().zip(
+        s.policy
+            .embed_words(&before.current)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap(),
+    );
+    assert!(
+        moved.map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max) > 0.0,
+        "the embeddings move"
+    );
+    // With the real prompt the same state projects again and the search carries on.
+    optimize::gd_step(&pb, &cfg, &mut st).unwrap();
+    assert_eq!(st.step, 4);
+    assert!(retokenizes(&s.tok, &st.current, &s.prompts));
+}
+
+#[test]
 fn same_seed_same_run_and_resume_equals_uninterrupted() {
     let s = Setup::new();
     let pb = s.problem();
