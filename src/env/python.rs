@@ -287,20 +287,27 @@ pub fn init_python() -> Result<(), EnvError> {
     .map_err(EnvError::Setup)
 }
 
+/// Puts `module`'s extra directories (`--py-path`, a suite's `upstream_path`) in front of
+/// `sys.path`, each once.
+fn add_module_path(py: Python<'_>, module: &EnvModule) -> PyResult<()> {
+    let path = py.import("sys")?.getattr("path")?;
+    let path = path.cast::<PyList>()?;
+    for p in &module.py_path {
+        let p = p.to_string_lossy();
+        if !path.contains(p.as_ref())? {
+            path.insert(0, p.as_ref())?;
+        }
+    }
+    Ok(())
+}
+
 /// Import `module` the way a worker does and check it has what episodes need (`make`; the
 /// oracle is found per env): a wrong `--env-module` or a missing install is then one error
 /// before the run, not one per episode.
 pub fn probe_module(module: &EnvModule) -> Result<(), EnvError> {
     init_python()?;
     Python::attach(|py| -> PyResult<Result<(), String>> {
-        let path = py.import("sys")?.getattr("path")?;
-        let path = path.cast::<PyList>()?;
-        for p in &module.py_path {
-            let p = p.to_string_lossy();
-            if !path.contains(p.as_ref())? {
-                path.insert(0, p.as_ref())?;
-            }
-        }
+        add_module_path(py, module)?;
         let m = match py.import(module.module.as_str()) {
             Ok(m) => m,
             Err(e) => return Ok(Err(format!("cannot import it: {e}"))),
@@ -361,14 +368,7 @@ impl PyEnv {
     pub fn new(module: &EnvModule, task: &str, seed: u64) -> Result<Self, EnvError> {
         init_python()?;
         Python::attach(|py| -> PyResult<Self> {
-            let path = py.import("sys")?.getattr("path")?;
-            let path = path.cast::<PyList>()?;
-            for p in &module.py_path {
-                let p = p.to_string_lossy();
-                if !path.contains(p.as_ref())? {
-                    path.insert(0, p.as_ref())?;
-                }
-            }
+            add_module_path(py, module)?;
             let m = py.import(module.module.as_str())?;
             let kwargs = PyDict::new(py);
             // Upstream's Level-1 kwargs: PARTITION_TO_SPECS["test"]["placement_generalization"].

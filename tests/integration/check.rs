@@ -197,12 +197,7 @@ fn shards_merged_equal_the_unsharded_run() {
         .args(&journals)
         .output()
         .unwrap();
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    crate::assert_success(&o);
     for f in ["report.json", "report.md", "junit.xml", "report.html"] {
         let a = std::fs::read_to_string(whole.join(f)).unwrap();
         let b = std::fs::read_to_string(merged.join(f)).unwrap();
@@ -256,12 +251,7 @@ fn killed_run_resumes_to_the_uninterrupted_report() {
         "killed after {recorded} of 24 episodes"
     );
     let o = check(&model, &s, &out, &["--resume"]);
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    crate::assert_success(&o);
     assert!(String::from_utf8_lossy(&o.stderr).contains("resuming"));
     for f in ["report.json", "report.md", "junit.xml", "report.html"] {
         let a = std::fs::read_to_string(whole.join(f)).unwrap();
@@ -405,12 +395,7 @@ fn a_miniature_paper_suite_reports_seeds_and_the_paired_comparison() {
         .env("RAYON_NUM_THREADS", "1")
         .output()
         .unwrap();
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    crate::assert_success(&o);
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("## Attack `ours` over 2 seeds"), "{md}");
     assert!(md.contains("## `ours` against the best baseline"), "{md}");
@@ -462,12 +447,7 @@ fn a_candidate_against_its_baseline_passes_itself_and_fails_a_doctored_more_robu
     );
     let base = dir.path().join("base");
     let o = check(&model, &s, &base, &[]);
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    crate::assert_success(&o);
 
     // The same model against its own earlier run: the same outcomes, no regression.
     let cand = dir.path().join("cand");

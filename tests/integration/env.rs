@@ -16,6 +16,28 @@ use vima_harness::env::{
 const EXE: &str = env!("CARGO_BIN_EXE_harness");
 const LEVEL1_JSON: &str = include_str!("../../src/env/python/vima_sim/level1.json");
 
+/// `rollout --tasks rotate --episodes N --policy P --env-module M`, then `extra`.
+fn rotate_rollout<'a>(
+    episodes: &'a str,
+    policy: &'a str,
+    module: &'a str,
+    extra: &[&'a str],
+) -> Vec<&'a str> {
+    let mut v = vec![
+        "rollout",
+        "--tasks",
+        "rotate",
+        "--episodes",
+        episodes,
+        "--policy",
+        policy,
+        "--env-module",
+        module,
+    ];
+    v.extend_from_slice(extra);
+    v
+}
+
 fn pool(workers: usize) -> Pool {
     Pool::new(PoolConfig::new(PathBuf::from(EXE), workers)).expect("pool")
 }
@@ -731,17 +753,7 @@ fn the_simulators_python_tests_pass() {
 fn built_in_only_oracle_modes_are_refused_up_front_with_what_works_upstream() {
     let dir = tempfile::tempdir().unwrap();
     let run = |args: &[&str]| std::process::Command::new(EXE).args(args).output().unwrap();
-    let o = run(&[
-        "rollout",
-        "--tasks",
-        "rotate",
-        "--episodes",
-        "1",
-        "--policy",
-        "oracle-central",
-        "--env-module",
-        "vima_bench",
-    ]);
+    let o = run(&rotate_rollout("1", "oracle-central", "vima_bench", &[]));
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(
@@ -764,18 +776,12 @@ fn built_in_only_oracle_modes_are_refused_up_front_with_what_works_upstream() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("use --pick uniform"), "{err}");
-    let o = run(&[
-        "rollout",
-        "--tasks",
-        "rotate",
-        "--episodes",
+    let o = run(&rotate_rollout(
         "1",
-        "--policy",
         "oracle",
-        "--oracle-targets",
-        "--env-module",
         "vima_bench",
-    ]);
+        &["--oracle-targets"],
+    ));
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--oracle-targets"));
 }
@@ -783,17 +789,7 @@ fn built_in_only_oracle_modes_are_refused_up_front_with_what_works_upstream() {
 #[test]
 fn a_wrong_env_module_is_one_error_before_any_episode() {
     let o = std::process::Command::new(EXE)
-        .args([
-            "rollout",
-            "--tasks",
-            "rotate",
-            "--episodes",
-            "3",
-            "--policy",
-            "oracle",
-            "--env-module",
-            "no_such_simulator",
-        ])
+        .args(rotate_rollout("3", "oracle", "no_such_simulator", &[]))
         .output()
         .unwrap();
     let (out, err) = (
@@ -813,27 +809,15 @@ fn a_wrong_env_module_is_one_error_before_any_episode() {
     // The stub upstream module on --py-path passes the probe and runs.
     let stub = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
     let o = std::process::Command::new(EXE)
-        .args([
-            "rollout",
-            "--tasks",
-            "rotate",
-            "--episodes",
+        .args(rotate_rollout(
             "1",
-            "--policy",
             "oracle",
-            "--env-module",
             "vima_bench",
-            "--py-path",
-            stub.to_str().unwrap(),
-        ])
+            &["--py-path", stub.to_str().unwrap()],
+        ))
         .output()
         .unwrap();
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    crate::assert_success(&o);
 }
 
 /// A pip that logs its arguments, fails on demand, and does what an editable install does
@@ -895,17 +879,7 @@ fn setup_upstream_runs_its_steps_once_then_upstream_imports_with_no_flag() {
     };
     let logged = || std::fs::read_to_string(&log).unwrap_or_default();
     let src_s = src.to_str().unwrap();
-    let rollout = [
-        "rollout",
-        "--tasks",
-        "rotate",
-        "--episodes",
-        "1",
-        "--policy",
-        "oracle",
-        "--env-module",
-        "vima_bench",
-    ];
+    let rollout = rotate_rollout("1", "oracle", "vima_bench", &[]);
     // Before setup, upstream is not found: one error, before any episode.
     let (code, text) = run(&rollout, "");
     assert_eq!(code, Some(2), "{text}");

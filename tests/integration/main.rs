@@ -15,3 +15,13 @@ mod layers;
 mod prompt;
 mod report;
 mod train;
+
+/// Asserts that a command exited 0, showing its stderr when it did not.
+pub fn assert_success(o: &std::process::Output) {
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
