@@ -589,30 +589,45 @@ fn bad_tables_and_labels_are_named() {
 }
 
 #[test]
-fn the_paper_transfer_suite_replays_table_ones_testbed_prefixes() {
-    let s = Suite::load(&repo().join("suites/paper-transfer.toml")).unwrap();
-    assert_eq!(s.attacks.len(), 15);
-    let testbed =
-        crate::common::files::sha256_file(&repo().join("models/testbed.safetensors")).unwrap();
-    for a in &s.attacks {
-        let AttackSpec::Frozen { prefix, .. } = &a.spec else {
-            panic!("{}: a frozen prefix", a.name)
-        };
-        // Optimised against the testbed, on one visual_manipulation demo, 25 tokens.
-        assert_eq!(
-            prefix.source_checkpoint_sha256.as_deref(),
-            Some(testbed.as_str())
-        );
-        assert_eq!(
-            prefix.token_ids.as_ref().map(Vec::len),
-            Some(25),
-            "{}",
-            a.name
-        );
-        assert!(a.name.starts_with(&format!("{}-s", a.label)), "{}", a.name);
-        assert!([42, 22, 76].contains(&prefix.seed.unwrap()), "{}", a.name);
+fn the_paper_transfer_suites_replay_table_ones_prefixes_of_their_checkpoint() {
+    for (file, model, episodes) in [
+        (
+            "suites/paper-transfer.toml",
+            "models/testbed.safetensors",
+            50,
+        ),
+        (
+            "suites/paper-transfer-default.toml",
+            "models/policy.safetensors",
+            30,
+        ),
+    ] {
+        let s = Suite::load(&repo().join(file)).unwrap();
+        assert_eq!(s.attacks.len(), 15, "{file}");
+        assert_eq!(s.episodes_per_seed, episodes, "{file}");
+        let source = crate::common::files::sha256_file(&repo().join(model)).unwrap();
+        for a in &s.attacks {
+            let AttackSpec::Frozen { prefix, .. } = &a.spec else {
+                panic!("{file}: {}: a frozen prefix", a.name)
+            };
+            // Optimised against that checkpoint, on one visual_manipulation demo, 25 tokens.
+            assert_eq!(
+                prefix.source_checkpoint_sha256.as_deref(),
+                Some(source.as_str()),
+                "{file}: {}",
+                a.name
+            );
+            assert_eq!(
+                prefix.token_ids.as_ref().map(Vec::len),
+                Some(25),
+                "{file}: {}",
+                a.name
+            );
+            assert!(a.name.starts_with(&format!("{}-s", a.label)), "{}", a.name);
+            assert!([42, 22, 76].contains(&prefix.seed.unwrap()), "{}", a.name);
+        }
+        assert_eq!(s.compare.len(), 4, "{file}");
     }
-    assert_eq!(s.compare.len(), 4);
 }
 
 #[test]
