@@ -109,6 +109,17 @@ fn main_error_messages() {
             ],
         ),
         (
+            "error_missing_checkpoint",
+            vec![
+                "check".into(),
+                format!("{tmp}/none.safetensors"),
+                "--suite".into(),
+                format!("{root}/suites/smoke.toml"),
+                "--out".into(),
+                format!("{tmp}/out"),
+            ],
+        ),
+        (
             "error_bad_shard",
             vec!["check".into(), "--shard".into(), "5/4".into()],
         ),
