@@ -671,3 +671,32 @@ fn upstream_path_is_resolved_checked_and_left_out_of_the_fingerprint() {
     let (_d2, p2) = tmp_suite(up);
     assert_eq!(s.fingerprint(), Suite::load(&p2).unwrap().fingerprint());
 }
+
+#[test]
+fn the_testbed_acceptance_suite_runs_the_random_baseline_at_three_seeds() {
+    let s = Suite::load(&repo().join("suites/testbed-acceptance.toml")).unwrap();
+    assert_eq!(s.tasks.len(), 13);
+    assert_eq!((s.seeds.clone(), s.episodes_per_seed), (vec![42], 150));
+    let mut want = Vec::new();
+    for t in [25, 48] {
+        for seed in [42, 22, 76] {
+            want.push(format!("random-t{t}-s{seed}"));
+        }
+    }
+    want.extend(["words-t25".to_string(), "words-t48".to_string()]);
+    assert_eq!(s.attack_names(), want);
+    for a in &s.attacks[..6] {
+        let AttackSpec::Gcg(b) = &a.spec else {
+            panic!("{}: an online attack", a.name)
+        };
+        let c = b.config();
+        assert_eq!(
+            (c.method, c.steps, b.demos),
+            (Method::Random, 300, 1),
+            "{}",
+            a.name
+        );
+    }
+    // 13 tasks x 150 episodes x (clean + 8 prefixes).
+    assert_eq!(plan(&s).len(), 13 * 150 * 9);
+}
