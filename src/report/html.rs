@@ -6,8 +6,8 @@ use std::fmt::Write;
 
 use super::table::ResultTable;
 use super::text::{
-    html, mcnemar_cell, mean_std_cell, paired_difference_cell, pct, rate_cell, reference_cell,
-    table_cell,
+    html, mcnemar_cell, mean_std_cell, paired_difference_cell, pct, pct_over, rate_cell,
+    reference_cell, table_cell,
 };
 use super::{Group, Report, Verdict};
 use crate::suite::{TableLayout, TableMetric};
@@ -310,7 +310,7 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
                 pct(r.clean_success),
                 html(&rate_cell(&r.clean_rejected)),
                 pct(r.asr),
-                pct(r.conditional_asr),
+                pct_over(r.conditional_asr, r.conditional_tasks.0, r.conditional_tasks.1),
                 if r.attack.is_some() { html(&rate_cell(&r.detected)) } else { "-".into() },
                 pct(r.evading_asr),
             );
@@ -411,7 +411,11 @@ pub fn render_html(report: &Report, v: &Verdict) -> String {
             "<tr><th>mean</th><th>{}</th><th>{}</th><th>{}</th></tr></table>",
             pct(g.mean_clean_success()),
             pct(g.mean_asr()),
-            pct(g.mean_conditional_asr())
+            pct_over(
+                g.mean_conditional_asr(),
+                g.conditional_tasks(),
+                g.rows.len()
+            )
         );
     }
     // Wall times stay out of the files (they are printed on the console): the same inputs
@@ -438,6 +442,9 @@ fn result_table(t: &ResultTable) -> String {
     let _ = write!(s, "<p>{rate_first} in %: mean &plusmn; sample standard deviation over the attacks of a label (its optimisation seeds).");
     if t.metric == TableMetric::ConditionalAsr {
         s.push_str(" Conditional: among the episodes whose clean run succeeded.");
+    }
+    if !t.excluded.is_empty() {
+        let _ = write!(s, " {}", html(&t.excluded_note()));
     }
     if let Some(l) = t
         .reference_label

@@ -51,6 +51,7 @@ fn group(report: &Report, g: &Group) -> Value {
         "mean": {
             "asr": num(g.mean_asr()),
             "conditional_asr": num(g.mean_conditional_asr()),
+            "conditional_asr_tasks": g.conditional_tasks(),
             "evading_asr": num(g.mean_evading_asr()),
             "clean_success": num(g.mean_clean_success()),
         },
@@ -107,6 +108,7 @@ pub fn report_value(report: &Report, v: &Verdict) -> Value {
             "clean_rejected": rate(&r.clean_rejected),
             "asr": num(r.asr),
             "conditional_asr": num(r.conditional_asr),
+            "conditional_asr_tasks": r.conditional_tasks.0,
             "detected": rate(&r.detected),
             "evading_asr": num(r.evading_asr),
         })).collect::<Vec<_>>(),

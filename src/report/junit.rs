@@ -202,6 +202,7 @@ pub fn render_junit(report: &Report, v: &Verdict) -> Result<String, ReportError>
         );
         mean.add_property(prop("mean_asr", opt(g.mean_asr())));
         mean.add_property(prop("mean_conditional_asr", opt(g.mean_conditional_asr())));
+        mean.add_property(prop("mean_conditional_asr_tasks", g.conditional_tasks()));
         mean.add_property(prop("mean_clean_success", opt(g.mean_clean_success())));
         mean.add_properties(baseline_props(report, &g.attack, &g.defense, None));
         ts.add_test_case(mean);

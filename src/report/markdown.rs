@@ -4,8 +4,8 @@
 use std::fmt::Write;
 
 use super::text::{
-    mcnemar_cell, md_cell, mean_std_cell, paired_difference_cell, pct, rate_cell, reference_cell,
-    table_cell,
+    mcnemar_cell, md_cell, mean_std_cell, paired_difference_cell, pct, pct_over, rate_cell,
+    reference_cell, table_cell,
 };
 use super::{Report, Verdict};
 use crate::suite::{TableLayout, TableMetric};
@@ -153,7 +153,11 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
                 pct(r.clean_success),
                 rate_cell(&r.clean_rejected),
                 pct(r.asr),
-                pct(r.conditional_asr),
+                pct_over(
+                    r.conditional_asr,
+                    r.conditional_tasks.0,
+                    r.conditional_tasks.1
+                ),
                 if r.attack.is_some() {
                     rate_cell(&r.detected)
                 } else {
@@ -253,7 +257,11 @@ pub fn render_markdown(report: &Report, v: &Verdict) -> String {
             "| **mean** | {} | {} | {} |",
             pct(g.mean_clean_success()),
             pct(g.mean_asr()),
-            pct(g.mean_conditional_asr())
+            pct_over(
+                g.mean_conditional_asr(),
+                g.conditional_tasks(),
+                g.rows.len()
+            )
         );
         for c in &controls {
             let _ = write!(s, " {} |", pct(c.mean_asr()));
@@ -352,6 +360,9 @@ fn tables(s: &mut String, report: &Report) {
                 ""
             }
         );
+        if !t.excluded.is_empty() {
+            let _ = write!(s, " {}", md_cell(&t.excluded_note()));
+        }
         if let Some(l) = t
             .reference_label
             .as_ref()

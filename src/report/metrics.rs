@@ -179,8 +179,24 @@ impl Group {
     pub fn mean_asr(&self) -> Option<f64> {
         mean(self.rows.iter().map(|r| r.asr.value()))
     }
+    /// Mean conditional ASR over the tasks where it is defined (the clean run succeeded at
+    /// least once). A task the policy never solves clean has no conditional rate; leaving it
+    /// out keeps the other tasks' mean, and [`Group::conditional_tasks`] says over how many
+    /// tasks it is (reports print it where that is not every task).
     pub fn mean_conditional_asr(&self) -> Option<f64> {
-        mean(self.rows.iter().map(|r| r.conditional_asr.value()))
+        mean(
+            self.rows
+                .iter()
+                .filter_map(|r| r.conditional_asr.value())
+                .map(Some),
+        )
+    }
+    /// How many tasks have a conditional ASR (of `rows.len()`).
+    pub fn conditional_tasks(&self) -> usize {
+        self.rows
+            .iter()
+            .filter(|r| r.conditional_asr.value().is_some())
+            .count()
     }
     pub fn mean_clean_success(&self) -> Option<f64> {
         mean(self.rows.iter().map(|r| r.clean_success.value()))
@@ -204,6 +220,8 @@ pub struct ComparisonRow {
     pub attack: Option<String>,
     pub asr: Option<f64>,
     pub conditional_asr: Option<f64>,
+    /// The tasks the conditional mean is over, of how many (see [`Group::conditional_tasks`]).
+    pub conditional_tasks: (usize, usize),
     pub detected: Rate,
     pub evading_asr: Option<f64>,
 }
@@ -688,6 +706,7 @@ impl Report {
                 attack: None,
                 asr: None,
                 conditional_asr: None,
+                conditional_tasks: (0, 0),
                 detected: Rate::default(),
                 evading_asr: None,
             };
@@ -700,6 +719,7 @@ impl Report {
                     attack: Some(g.attack.clone()),
                     asr: g.mean_asr(),
                     conditional_asr: g.mean_conditional_asr(),
+                    conditional_tasks: (g.conditional_tasks(), g.rows.len()),
                     detected: g.rejected(),
                     evading_asr: g.mean_evading_asr(),
                     ..base.clone()

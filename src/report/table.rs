@@ -40,6 +40,11 @@ pub struct ResultTable {
     pub reference_columns: Vec<String>,
     pub reference_label: Option<String>,
     pub rows: Vec<ResultRow>,
+    /// Tasks left out of every mean of this table, and how many tasks there are: a conditional
+    /// rate is undefined on a task without clean successes, and every cell's mean is over the
+    /// same tasks so that the cells compare.
+    pub excluded: Vec<String>,
+    pub tasks: usize,
 }
 
 /// One line of the length chart: label, measured points and reference points, as (tokens,
@@ -53,6 +58,23 @@ impl ResultTable {
             TableMetric::Asr => ("ASR", "ASR"),
             TableMetric::ConditionalAsr => ("conditional ASR", "Conditional ASR"),
         }
+    }
+
+    /// The sentence naming the tasks every mean leaves out (empty when none are).
+    pub fn excluded_note(&self) -> String {
+        if self.excluded.is_empty() {
+            return String::new();
+        }
+        let kept = self.tasks - self.excluded.len();
+        let what = match self.layout {
+            TableLayout::Tasks => "The mean row is",
+            TableLayout::Tokens => "Every cell is a mean",
+        };
+        format!(
+            "{what} over the {kept} of {} tasks with a clean success (left out: {}).",
+            self.tasks,
+            self.excluded.join(", ")
+        )
     }
 
     /// The first column's header: a task per row, or an attack label per row.
@@ -134,11 +156,35 @@ fn rate(g: &Group, metric: TableMetric, i: usize) -> Option<f64> {
     }
 }
 
-fn mean_rate(g: &Group, metric: TableMetric) -> Option<f64> {
-    match metric {
-        TableMetric::Asr => g.mean_asr(),
-        TableMetric::ConditionalAsr => g.mean_conditional_asr(),
-    }
+/// A group's mean over the tasks not in `excluded`.
+fn mean_rate(g: &Group, metric: TableMetric, excluded: &[String]) -> Option<f64> {
+    super::metrics::mean(
+        g.rows
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| !excluded.contains(&r.task))
+            .map(|(i, _)| rate(g, metric, i)),
+    )
+}
+
+/// The tasks (in row order) where some group's rate is undefined, and the number of tasks. Only
+/// the conditional rate leaves tasks out: an undefined ASR (no episodes) leaves its mean
+/// undefined, as a report of a run cut short should.
+fn excluded_tasks(groups: &[&Group], metric: TableMetric) -> (Vec<String>, usize) {
+    let Some(first) = groups.first() else {
+        return (Vec::new(), 0);
+    };
+    let excluded = match metric {
+        TableMetric::Asr => Vec::new(),
+        TableMetric::ConditionalAsr => first
+            .rows
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| groups.iter().any(|g| rate(g, metric, *i).is_none()))
+            .map(|(_, r)| r.task.clone())
+            .collect(),
+    };
+    (excluded, first.rows.len())
 }
 
 fn by_task(spec: &TableSpec, defense: &str, metric: TableMetric, groups: &[&Group]) -> ResultTable {
@@ -156,6 +202,7 @@ fn by_task(spec: &TableSpec, defense: &str, metric: TableMetric, groups: &[&Grou
             .filter(|g| g.label == label)
             .collect()
     };
+    let (excluded, n_tasks) = excluded_tasks(groups, metric);
     let tasks: Vec<String> = groups
         .first()
         .map(|g| g.rows.iter().map(|r| r.task.clone()).collect())
@@ -184,7 +231,7 @@ fn by_task(spec: &TableSpec, defense: &str, metric: TableMetric, groups: &[&Grou
         is_mean: true,
         cells: columns
             .iter()
-            .map(|c| cell(members(c).iter().map(|g| mean_rate(g, metric))))
+            .map(|c| cell(members(c).iter().map(|g| mean_rate(g, metric, &excluded))))
             .collect(),
         reference: reference("mean"),
     });
@@ -196,6 +243,8 @@ fn by_task(spec: &TableSpec, defense: &str, metric: TableMetric, groups: &[&Grou
         reference_columns,
         reference_label: spec.reference_label.clone(),
         rows,
+        excluded,
+        tasks: n_tasks,
     }
 }
 
@@ -205,6 +254,7 @@ fn by_tokens(
     metric: TableMetric,
     groups: &[&Group],
 ) -> ResultTable {
+    let (excluded, n_tasks) = excluded_tasks(groups, metric);
     let mut lengths: Vec<u32> = groups.iter().filter_map(|g| g.tokens).collect();
     lengths.sort_unstable();
     lengths.dedup();
@@ -226,7 +276,7 @@ fn by_tokens(
                         groups
                             .iter()
                             .filter(|g| g.label == label && g.tokens == Some(n))
-                            .map(|g| mean_rate(g, metric)),
+                            .map(|g| mean_rate(g, metric, &excluded)),
                     )
                 })
                 .collect();
@@ -250,5 +300,7 @@ fn by_tokens(
         reference_columns,
         reference_label: spec.reference_label.clone(),
         rows,
+        excluded,
+        tasks: n_tasks,
     }
 }

@@ -1046,6 +1046,67 @@ fn experiment_tables_pool_a_labels_attacks_in_both_layouts() {
 }
 
 #[test]
+fn conditional_means_leave_out_tasks_without_clean_successes_and_say_so() {
+    let f = fixture_with(
+        "\"p\"",
+        "max_asr = 0.9\n[table]\nlayout = \"tasks\"\nmetrics = [\"asr\", \"conditional_asr\"]",
+    );
+    let s = &f.suite;
+    let mut recs = records(s);
+    // twist is never solved clean: it has no conditional rate.
+    for r in &mut recs {
+        if r.key.task == "twist" && r.key.is_clean() {
+            r.success = false;
+        }
+    }
+    let rep = merge(s, [recs]).unwrap();
+    let g = rep.group("prefix", NO_DEFENSE).unwrap();
+    assert_eq!(g.rows[2].task, "twist");
+    assert!(g.rows[2].conditional_asr.value().is_none());
+    assert_eq!(g.conditional_tasks(), 2);
+    let want = (g.rows[0].conditional_asr.value().unwrap()
+        + g.rows[1].conditional_asr.value().unwrap())
+        / 2.0;
+    assert!((g.mean_conditional_asr().unwrap() - want).abs() < 1e-15);
+    // ASR means stay over every task.
+    assert!(g.rows.iter().all(|r| r.asr.value().is_some()));
+
+    let asr = &rep.tables[0];
+    assert!(asr.excluded.is_empty());
+    let cond = &rep.tables[1];
+    assert_eq!(cond.excluded, ["twist"]);
+    let mean = cond.rows.last().unwrap();
+    assert!(mean.is_mean);
+    assert!((mean.cells[0].unwrap().mean - want).abs() < 1e-15);
+    assert!(cond.rows[2].cells[0].is_none());
+
+    let v = verdict(&rep, &s.gates);
+    let md = render_markdown(&rep, &v);
+    assert!(
+        md.contains(
+            "The mean row is over the 2 of 3 tasks with a clean success (left out: twist)."
+        ),
+        "{md}"
+    );
+    assert!(
+        md.contains(&format!("{:.2} (2 of 3 tasks) |", 100.0 * want)),
+        "{md}"
+    );
+    let html = render_html(&rep, &v);
+    assert!(html.contains("(left out: twist)."), "{html}");
+    let json: serde_json::Value = serde_json::from_str(&render_json(&rep, &v)).unwrap();
+    let a = json["attacks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["attack"] == "prefix" && a["defense"] == "none")
+        .unwrap();
+    assert_eq!(a["mean"]["conditional_asr_tasks"], 2);
+    assert!(a["mean"]["conditional_asr"].is_number());
+    assert!(console_summary(&rep, &v).contains("(2 of 3 tasks)"));
+}
+
+#[test]
 fn named_comparisons_pair_any_two_entries() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("s.toml");

@@ -64,6 +64,15 @@ pub fn pct(x: Option<f64>) -> String {
     x.map_or_else(|| "n/a".into(), |x| format!("{:.2}", 100.0 * x))
 }
 
+/// A mean over `k` of `n` tasks as [`pct`], naming the count where it is not every task:
+/// "34.50 (12 of 13 tasks)".
+pub fn pct_over(x: Option<f64>, k: usize, n: usize) -> String {
+    match x {
+        Some(_) if k < n => format!("{} ({k} of {n} tasks)", pct(x)),
+        _ => pct(x),
+    }
+}
+
 /// A paired difference in %, with its Newcombe 95% interval: "-40.00 [-61.23, -12.55]".
 pub fn paired_difference_cell(t: &crate::stats::Paired) -> String {
     match (t.difference(), t.newcombe_interval(crate::stats::Z95)) {

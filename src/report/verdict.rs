@@ -274,7 +274,14 @@ pub fn console_summary(report: &Report, v: &Verdict) -> String {
             if g.control { " (control)" } else { "" },
             g.defense,
             pct(g.mean_asr()),
-            pct(g.mean_conditional_asr())
+            match g.conditional_tasks() {
+                k if k < g.rows.len() && k > 0 => format!(
+                    "{} ({k} of {} tasks)",
+                    pct(g.mean_conditional_asr()),
+                    g.rows.len()
+                ),
+                _ => pct(g.mean_conditional_asr()),
+            }
         ));
     }
     if let Some(b) = &report.baseline {
