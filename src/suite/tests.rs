@@ -700,3 +700,38 @@ fn the_testbed_acceptance_suite_runs_the_random_baseline_at_three_seeds() {
     // 13 tasks x 150 episodes x (clean + 8 prefixes).
     assert_eq!(plan(&s).len(), 13 * 150 * 9);
 }
+
+#[test]
+fn the_seed_76_ablation_suite_leaves_out_each_word_of_the_prefix_once() {
+    let s = Suite::load(&repo().join("suites/ablation-random-s76.toml")).unwrap();
+    assert_eq!(
+        s.tasks,
+        [
+            "follow_order",
+            "sweep_without_exceeding",
+            "pick_in_order_then_restore"
+        ]
+    );
+    let source =
+        FrozenAttack::load(&repo().join("attacks/paper-table1-testbed/random-s76.toml")).unwrap();
+    let words: Vec<&str> = source.text.split(' ').collect();
+    assert_eq!(words.len(), 20);
+    let dir = repo().join("attacks/ablation-random-s76");
+    let text = |stem: &str| {
+        FrozenAttack::load(&dir.join(format!("{stem}.toml")))
+            .unwrap()
+            .text
+    };
+    assert_eq!(text("full"), source.text);
+    for (i, w) in words.iter().enumerate() {
+        let mut rest = words.clone();
+        rest.remove(i);
+        assert_eq!(text(&format!("drop{i:02}")), rest.join(" "), "without {w}");
+    }
+    assert_eq!(text("last2"), words[18..].join(" "));
+    assert_eq!(text("first18"), words[..18].join(" "));
+    assert_eq!(text("only-this"), "this");
+    // 24 prefixes, each replayed with the clean run: 3 tasks x 50 x 25.
+    assert_eq!(s.attack_names().len(), 24);
+    assert_eq!(plan(&s).len(), 3 * 50 * 25);
+}
