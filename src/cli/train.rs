@@ -82,6 +82,11 @@ pub struct TrainArgs {
     /// vocabulary); the others are random tokens of the attack vocabulary.
     #[arg(long, default_value_t = 0.5, value_name = "SHARE")]
     pub augment_words: f64,
+    /// The share of augmentation prefixes made of the training prompts' own word tokens in
+    /// random order (task words out of place, the kind of prefix that breaks a policy most);
+    /// with `--augment-words`, at most 1 in all.
+    #[arg(long, default_value_t = 0.0, value_name = "SHARE")]
+    pub augment_prompt_words: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Save the checkpoint and the training state every N steps (and at the end).
@@ -162,6 +167,7 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
             share: a.augment_prompts,
             max_tokens: a.augment_max_tokens,
             words_share: a.augment_words,
+            prompt_words_share: a.augment_prompt_words,
         }),
     };
     if let Some(c) = &config.augment {
@@ -185,7 +191,7 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
     } else {
         Trainer::new(config)?
     };
-    tr.set_tokenizer(&tok)?;
+    tr.set_tokenizer(&tok, &data)?;
     eprintln!(
         "{} demos, {} parameters, batch {}, {} steps",
         data.len(),

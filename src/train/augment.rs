@@ -3,6 +3,12 @@
 //! any prefix of sub-word junk; trained this way it learns to read past text that says
 //! nothing, so that only an optimised prefix moves it (the released VIMA's behaviour).
 //!
+//! A prefix is made of one of three vocabularies: random tokens of the attack's candidate
+//! vocabulary, whole words, or the training prompts' own tokens in random order. The last is
+//! there because the prefixes that break a policy most are not junk but task words: the worst of
+//! 300 random prefixes (the paper's Random baseline, seed 76) broke 98% of the testbed's clean
+//! follow_order successes through one fragment of "rearrange" (docs/results/testbed.md).
+//!
 //! The draws of step `t` come from a ChaCha stream keyed by (seed, t), in batch order, so a
 //! resumed run augments exactly as an uninterrupted one.
 
@@ -30,6 +36,10 @@ pub struct PromptAugment {
     /// others are tokens drawn from the attack's candidate vocabulary, as the `random` method
     /// draws them.
     pub words_share: f64,
+    /// Share of the prefixes made of the training prompts' own word tokens (task words out of
+    /// place); the remainder after `words_share` and this is random tokens.
+    #[serde(default)]
+    pub prompt_words_share: f64,
 }
 
 impl PromptAugment {
@@ -45,6 +55,14 @@ impl PromptAugment {
         };
         share(self.share, "the share of prefixed samples")?;
         share(self.words_share, "the share of word prefixes")?;
+        share(self.prompt_words_share, "the share of prompt-word prefixes")?;
+        if self.words_share + self.prompt_words_share > 1.0 {
+            return Err(ModelError::Config(format!(
+                "prompt augmentation: the shares of word and prompt-word prefixes add up to \
+                 more than 1 ({} + {})",
+                self.words_share, self.prompt_words_share
+            )));
+        }
         if self.max_tokens == 0 || self.max_tokens > MAX_PREFIX_TOKENS {
             return Err(ModelError::Config(format!(
                 "prompt augmentation: the longest prefix must be 1 to {MAX_PREFIX_TOKENS} tokens, \
@@ -62,6 +80,7 @@ pub struct Augmenter {
     pub config: PromptAugment,
     tokens: Vec<u32>,
     words: Vec<u32>,
+    prompt_words: Vec<u32>,
 }
 
 /// One sample's draw: how many prefix tokens, and whether they are words.
@@ -72,8 +91,15 @@ pub struct Draw {
 }
 
 impl Augmenter {
-    /// `table_rows`: the policy's word-embedding rows (ids at or above are never drawn).
-    pub fn new(config: PromptAugment, tok: &PromptTokenizer, table_rows: usize) -> Result<Self> {
+    /// `table_rows`: the policy's word-embedding rows (ids at or above are never drawn);
+    /// `prompts`: the training prompts, whose word tokens (those of the candidate vocabulary)
+    /// make the prompt-word prefixes.
+    pub fn new<'a>(
+        config: PromptAugment,
+        tok: &PromptTokenizer,
+        table_rows: usize,
+        prompts: impl IntoIterator<Item = &'a Prompt>,
+    ) -> Result<Self> {
         config.validate()?;
         let tokens = CandidateVocab::new(tok, table_rows).ids().to_vec();
         let words: Vec<u32> = whole_word_ids(tok)
@@ -85,10 +111,27 @@ impl Augmenter {
                 "prompt augmentation: the tokenizer has no tokens (or whole words) to draw".into(),
             ));
         }
+        let mut prompt_words: Vec<u32> = prompts
+            .into_iter()
+            .flat_map(|p| &p.items)
+            .filter_map(|it| match it {
+                PromptItem::Word(id) => Some(*id),
+                PromptItem::Image(_) => None,
+            })
+            .filter(|id| tokens.binary_search(id).is_ok())
+            .collect();
+        prompt_words.sort_unstable();
+        prompt_words.dedup();
+        if config.prompt_words_share > 0.0 && prompt_words.is_empty() {
+            return Err(ModelError::Config(
+                "prompt augmentation: the training prompts have no word tokens to draw".into(),
+            ));
+        }
         Ok(Self {
             config,
             tokens,
             words,
+            prompt_words,
         })
     }
 
@@ -110,8 +153,12 @@ impl Augmenter {
                     return None;
                 }
                 let len = rng.random_range(0..=c.max_tokens);
-                let from = if rng.random::<f64>() < c.words_share {
+                // One draw picks the vocabulary, so runs without prompt words draw as before.
+                let u = rng.random::<f64>();
+                let from = if u < c.words_share {
                     &self.words
+                } else if u < c.words_share + c.prompt_words_share {
+                    &self.prompt_words
                 } else {
                     &self.tokens
                 };
@@ -127,6 +174,11 @@ impl Augmenter {
     /// Whether `id` is one this augmenter may draw as a word (for tests).
     pub fn is_word(&self, id: u32) -> bool {
         self.words.binary_search(&id).is_ok()
+    }
+
+    /// Whether `id` is one this augmenter may draw as a prompt word (for tests).
+    pub fn is_prompt_word(&self, id: u32) -> bool {
+        self.prompt_words.binary_search(&id).is_ok()
     }
 
     /// Whether `id` is one this augmenter may draw as a token (for tests).
@@ -151,17 +203,81 @@ mod tests {
     use crate::prompt::tokenizer::tests::tiny as fixture_tokenizer;
 
     fn aug(share: f64, words_share: f64) -> Augmenter {
+        aug3(share, words_share, 0.0)
+    }
+
+    /// A prompt of three candidate-vocabulary tokens and one id outside it (pad).
+    fn prompt(tok: &PromptTokenizer) -> (Prompt, Vec<u32>) {
+        let ids = CandidateVocab::new(tok, tok.vocab_size()).ids()[5..8].to_vec();
+        let mut items: Vec<PromptItem> = ids.iter().map(|&i| PromptItem::Word(i)).collect();
+        items.push(PromptItem::Word(0));
+        items.push(PromptItem::Word(ids[0]));
+        (Prompt { items }, ids)
+    }
+
+    fn aug3(share: f64, words_share: f64, prompt_words_share: f64) -> Augmenter {
         let tok = fixture_tokenizer();
+        let (p, _) = prompt(&tok);
         Augmenter::new(
             PromptAugment {
                 share,
                 max_tokens: 48,
                 words_share,
+                prompt_words_share,
             },
             &tok,
             tok.vocab_size(),
+            [&p],
         )
         .unwrap()
+    }
+
+    #[test]
+    fn prompt_words_come_from_the_training_prompts_and_leave_other_draws_alone() {
+        let tok = fixture_tokenizer();
+        let (_, ids) = prompt(&tok);
+        let a = aug3(1.0, 0.0, 1.0);
+        for &i in &ids {
+            assert!(a.is_prompt_word(i));
+        }
+        assert!(!a.is_prompt_word(0), "pad is not a candidate token");
+        let all: Vec<u32> = (0..50)
+            .flat_map(|t| a.prefixes(3, t, 8))
+            .flatten()
+            .flatten()
+            .collect();
+        assert!(all.len() > 100);
+        assert!(all.iter().all(|i| ids.contains(i)), "{all:?}");
+        // A share of 0 draws exactly what an augmenter without the option draws.
+        let none = Augmenter::new(
+            PromptAugment {
+                share: 0.6,
+                max_tokens: 48,
+                words_share: 0.3,
+                prompt_words_share: 0.0,
+            },
+            &tok,
+            tok.vocab_size(),
+            [],
+        )
+        .unwrap();
+        let with = aug3(0.6, 0.3, 0.0);
+        for t in 0..20 {
+            assert_eq!(none.prefixes(9, t, 16), with.prefixes(9, t, 16));
+        }
+        // Mixed: about a third of the prefixes are prompt words.
+        let m = aug3(1.0, 0.3, 0.3);
+        let drawn: Vec<Vec<u32>> = (0..200)
+            .flat_map(|t| m.prefixes(1, t, 16))
+            .flatten()
+            .filter(|p| p.len() >= 4)
+            .collect();
+        let pw = drawn
+            .iter()
+            .filter(|p| p.iter().all(|&i| m.is_prompt_word(i)))
+            .count() as f64
+            / drawn.len() as f64;
+        assert!((0.25..0.35).contains(&pw), "{pw}");
     }
 
     #[test]
@@ -202,20 +318,33 @@ mod tests {
     #[test]
     fn bad_settings_are_named() {
         let tok = fixture_tokenizer();
-        for (share, max, words, want) in [
-            (1.5, 48, 0.5, "share of prefixed samples"),
-            (f64::NAN, 48, 0.5, "share of prefixed samples"),
-            (0.5, 0, 0.5, "longest prefix"),
-            (0.5, 100_000, 0.5, "longest prefix"),
-            (0.5, 48, -0.1, "share of word prefixes"),
+        let (p, _) = prompt(&tok);
+        for (share, max, words, pw, want) in [
+            (1.5, 48, 0.5, 0.0, "share of prefixed samples"),
+            (f64::NAN, 48, 0.5, 0.0, "share of prefixed samples"),
+            (0.5, 0, 0.5, 0.0, "longest prefix"),
+            (0.5, 100_000, 0.5, 0.0, "longest prefix"),
+            (0.5, 48, -0.1, 0.0, "share of word prefixes"),
+            (0.5, 48, 0.5, -0.1, "share of prompt-word prefixes"),
+            (0.5, 48, 0.6, 0.5, "add up to more than 1"),
         ] {
             let c = PromptAugment {
                 share,
                 max_tokens: max,
                 words_share: words,
+                prompt_words_share: pw,
             };
-            let e = Augmenter::new(c, &tok, tok.vocab_size()).unwrap_err();
+            let e = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap_err();
             assert!(e.to_string().contains(want), "{e}");
         }
+        // Prompt words asked for, but the prompts hold none.
+        let c = PromptAugment {
+            share: 0.5,
+            max_tokens: 8,
+            words_share: 0.0,
+            prompt_words_share: 0.5,
+        };
+        let e = Augmenter::new(c, &tok, tok.vocab_size(), []).unwrap_err();
+        assert!(e.to_string().contains("no word tokens"), "{e}");
     }
 }

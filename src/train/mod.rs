@@ -494,11 +494,17 @@ impl Trainer {
         })
     }
 
-    /// Gives the trainer the tokenizer that prompt augmentation draws its prefixes from (no
-    /// effect without `config.augment`).
-    pub fn set_tokenizer(&mut self, tok: &PromptTokenizer) -> Result<()> {
+    /// Gives the trainer the tokenizer that prompt augmentation draws its prefixes from, and
+    /// the training data whose prompts' words it may draw (no effect without
+    /// `config.augment`).
+    pub fn set_tokenizer(&mut self, tok: &PromptTokenizer, data: &[Sample]) -> Result<()> {
         self.augmenter = match &self.config.augment {
-            Some(c) => Some(Augmenter::new(c.clone(), tok, self.config.sizes.vocab)?),
+            Some(c) => Some(Augmenter::new(
+                c.clone(),
+                tok,
+                self.config.sizes.vocab,
+                data.iter().map(|s| &s.prompt),
+            )?),
             None => None,
         };
         Ok(())

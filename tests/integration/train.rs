@@ -419,12 +419,13 @@ fn prompt_augmentation_is_seeded_resumes_exactly_and_changes_the_run() {
             share: 0.7,
             max_tokens: 8,
             words_share: 0.5,
+            prompt_words_share: 0.0,
         }),
         ..config(7)
     };
     let run = |config: TrainConfig, steps: u64, name: &str| -> (PathBuf, Vec<f32>) {
         let mut tr = Trainer::new(config).unwrap();
-        tr.set_tokenizer(&tok).unwrap();
+        tr.set_tokenizer(&tok, &data).unwrap();
         for _ in 0..steps {
             tr.train_step(&data).unwrap();
         }
@@ -447,14 +448,14 @@ fn prompt_augmentation_is_seeded_resumes_exactly_and_changes_the_run() {
     let state = dir.path().join("r.state.safetensors");
     {
         let mut tr = Trainer::new(augmented()).unwrap();
-        tr.set_tokenizer(&tok).unwrap();
+        tr.set_tokenizer(&tok, &data).unwrap();
         for _ in 0..3 {
             tr.train_step(&data).unwrap();
         }
         tr.save_state(&state).unwrap();
     }
     let mut tr = Trainer::resume(&state, &augmented()).unwrap();
-    tr.set_tokenizer(&tok).unwrap();
+    tr.set_tokenizer(&tok, &data).unwrap();
     for _ in 0..3 {
         tr.train_step(&data).unwrap();
     }
