@@ -307,6 +307,23 @@ mod tests {
     }
 
     #[test]
+    fn settings_saved_before_prompt_words_existed_still_read() {
+        // A training state written before the option holds no `prompt_words_share`.
+        let old: PromptAugment =
+            serde_json::from_str(r#"{"share":0.8,"max_tokens":48,"words_share":0.3}"#).unwrap();
+        assert_eq!(old.prompt_words_share, 0.0);
+        assert_eq!(
+            old,
+            PromptAugment {
+                share: 0.8,
+                max_tokens: 48,
+                words_share: 0.3,
+                prompt_words_share: 0.0,
+            }
+        );
+    }
+
+    #[test]
     fn shares_zero_and_one_are_exact() {
         assert!(aug(0.0, 0.5).prefixes(1, 1, 64).iter().all(Option::is_none));
         let all = aug(1.0, 0.0).prefixes(1, 1, 64);
