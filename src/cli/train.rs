@@ -83,7 +83,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 0.5, value_name = "SHARE")]
     pub augment_words: f64,
     /// The share of augmentation prefixes made of the training prompts' own word tokens in
-    /// random order (task words out of place, the kind of prefix that breaks a policy most);
+    /// random order (task words out of place, which random prefixes rarely hold);
     /// with `--augment-words`, at most 1 in all.
     #[arg(long, default_value_t = 0.0, value_name = "SHARE")]
     pub augment_prompt_words: f64,

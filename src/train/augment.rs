@@ -5,9 +5,10 @@
 //!
 //! A prefix is made of one of three vocabularies: random tokens of the attack's candidate
 //! vocabulary, whole words, or the training prompts' own tokens in random order. The last is
-//! there because the prefixes that break a policy most are not junk but task words: the worst of
-//! 300 random prefixes (the paper's Random baseline, seed 76) broke 98% of the testbed's clean
-//! follow_order successes through one fragment of "rearrange" (docs/results/testbed.md).
+//! there because the prefix that broke the testbed most was not junk but a task word out of
+//! place: the worst of 300 random prefixes (the paper's Random baseline, seed 76) broke 98% of
+//! the fourth trial's clean follow_order successes through one fragment of "rearrange"
+//! (docs/results/testbed.md).
 //!
 //! The draws of step `t` come from a ChaCha stream keyed by (seed, t), in batch order, so a
 //! resumed run augments exactly as an uninterrupted one.
