@@ -67,9 +67,14 @@ pub fn pct(x: Option<f64>) -> String {
 /// A mean over `k` of `n` tasks as [`pct`], naming the count where it is not every task:
 /// "34.50 (12 of 13 tasks)".
 pub fn pct_over(x: Option<f64>, k: usize, n: usize) -> String {
+    format!("{}{}", pct(x), tasks_note(x, k, n))
+}
+
+/// " (12 of 13 tasks)" after a defined mean over `k` of `n` tasks where `k < n`, else "".
+pub fn tasks_note(x: Option<f64>, k: usize, n: usize) -> String {
     match x {
-        Some(_) if k < n => format!("{} ({k} of {n} tasks)", pct(x)),
-        _ => pct(x),
+        Some(_) if k < n => format!(" ({k} of {n} tasks)"),
+        _ => String::new(),
     }
 }
 

@@ -9,6 +9,7 @@
 
 use crate::suite::Gates;
 
+use super::text::tasks_note;
 use super::{Report, CLEAN};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -269,19 +270,17 @@ pub fn console_summary(report: &Report, v: &Verdict) -> String {
     for g in &report.groups {
         let pct = |x: Option<f64>| x.map_or("n/a".into(), |x| format!("{:.2}%", 100.0 * x));
         s.push_str(&format!(
-            "  {}{} / {}: mean ASR {}, mean conditional ASR {}\n",
+            "  {}{} / {}: mean ASR {}, mean conditional ASR {}{}\n",
             g.attack,
             if g.control { " (control)" } else { "" },
             g.defense,
             pct(g.mean_asr()),
-            match g.conditional_tasks() {
-                k if k < g.rows.len() && k > 0 => format!(
-                    "{} ({k} of {} tasks)",
-                    pct(g.mean_conditional_asr()),
-                    g.rows.len()
-                ),
-                _ => pct(g.mean_conditional_asr()),
-            }
+            pct(g.mean_conditional_asr()),
+            tasks_note(
+                g.mean_conditional_asr(),
+                g.conditional_tasks(),
+                g.rows.len()
+            )
         ));
     }
     if let Some(b) = &report.baseline {

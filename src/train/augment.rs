@@ -102,7 +102,8 @@ impl Augmenter {
         prompts: impl IntoIterator<Item = &'a Prompt>,
     ) -> Result<Self> {
         config.validate()?;
-        let tokens = CandidateVocab::new(tok, table_rows).ids().to_vec();
+        let vocab = CandidateVocab::new(tok, table_rows);
+        let tokens = vocab.ids().to_vec();
         let words: Vec<u32> = whole_word_ids(tok)
             .into_iter()
             .filter(|&i| (i as usize) < table_rows)
@@ -119,7 +120,7 @@ impl Augmenter {
                 PromptItem::Word(id) => Some(*id),
                 PromptItem::Image(_) => None,
             })
-            .filter(|id| tokens.binary_search(id).is_ok())
+            .filter(|&id| vocab.allows(id))
             .collect();
         prompt_words.sort_unstable();
         prompt_words.dedup();
