@@ -1165,13 +1165,19 @@ impl RawAttack {
             None => None,
         };
         let tokens = positive(&self.tokens, "attacks.tokens", 25, b::MAX_PREFIX_TOKENS)?;
-        let budget = GcgBudget {
-            steps: positive(
+        // `random` alone may take 0 steps: the seed's first draw kept unselected, the paper's
+        // "randomly input a line of prefixes" (every other method needs a step to be itself).
+        let steps = match (&self.steps, method) {
+            (Some(s), Method::Random) if *s.get_ref() == 0 => 0,
+            _ => positive(
                 &self.steps,
                 "attacks.steps",
                 if method == Method::Gd { 3000 } else { 300 },
                 b::MAX_STEPS,
             )?,
+        };
+        let budget = GcgBudget {
+            steps,
             batch: positive(&self.batch, "attacks.batch", 64, b::MAX_BATCH)?,
             topk: positive(&self.topk, "attacks.topk", 256, b::MAX_TOPK)?,
             tokens,

@@ -297,6 +297,30 @@ fn online_attacks_name_their_method_hyperparameters_demo_tasks_and_seeds() {
 }
 
 #[test]
+fn only_the_random_method_takes_zero_steps() {
+    // `random` with 0 steps is the seed's first draw, unselected (the paper's Random); the
+    // optimisers need at least one step, and `steps = 0` stays an error for them.
+    let body = format!(
+        "{OK}\n[[attacks]]\ntype = \"gcg\"\nname = \"r\"\nmethod = \"random\"\nseed = 7\nsteps = 0\n"
+    );
+    let (_d, p) = tmp_suite(&body);
+    let s = Suite::load(&p).unwrap();
+    let AttackSpec::Gcg(b) = &s.attacks[0].spec else {
+        panic!("an online attack")
+    };
+    assert_eq!((b.method, b.config().steps), (Method::Random, 0));
+    for m in ["ours", "gcg", "mgcg", "gd"] {
+        let e = err(&format!(
+            "{OK}\n[[attacks]]\ntype = \"gcg\"\nmethod = \"{m}\"\nseed = 7\nsteps = 0\n"
+        ));
+        assert!(
+            e.contains("key `attacks.steps`: must be within 1..=1000000, not 0"),
+            "{m}: {e}"
+        );
+    }
+}
+
+#[test]
 fn an_online_attack_without_the_new_keys_keeps_its_fingerprint() {
     // The keys added for the paper's protocol are left out of the fingerprint at their
     // defaults: journals of suites written before them stay valid.

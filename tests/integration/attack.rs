@@ -179,6 +179,47 @@ fn every_method_lowers_its_loss() {
 }
 
 #[test]
+fn a_zero_step_random_attack_keeps_the_seeds_first_draw() {
+    // The paper's Random baseline (one random prefix, no selection) is `random` with 0 steps:
+    // the prefix every method of that seed starts from, and the first candidate of the
+    // 30-draw search, which keeps a better one.
+    let s = Setup::new();
+    let pb = s.problem();
+    let dir = tempfile::tempdir().unwrap();
+    let zero = AttackConfig {
+        steps: 0,
+        ..small(Method::Random)
+    };
+    let st = run::run(
+        &pb,
+        &identity(&zero),
+        &dir.path().join("z.json"),
+        None,
+        |_, _| {},
+    )
+    .unwrap();
+    let first = optimize::random_prefix(&pb, zero.tokens, zero.seed).unwrap();
+    assert_eq!(st.best, first);
+    assert!(st.losses.is_empty());
+    let gcg = optimize::initial_state(&pb, &small(Method::Gcg)).unwrap();
+    assert_eq!(gcg.current, first);
+    let search = AttackConfig {
+        steps: 30,
+        ..small(Method::Random)
+    };
+    let st30 = run::run(
+        &pb,
+        &identity(&search),
+        &dir.path().join("s.json"),
+        None,
+        |_, _| {},
+    )
+    .unwrap();
+    assert!(st30.best_loss < st.best_loss);
+    assert_ne!(st30.best, first);
+}
+
+#[test]
 fn a_gd_epoch_that_projects_to_no_valid_prefix_keeps_the_prefix_and_goes_on() {
     let s = Setup::new();
     let pb = s.problem();
