@@ -186,35 +186,22 @@ fn a_zero_step_random_attack_keeps_the_seeds_first_draw() {
     let s = Setup::new();
     let pb = s.problem();
     let dir = tempfile::tempdir().unwrap();
-    let zero = AttackConfig {
-        steps: 0,
-        ..small(Method::Random)
+    let random = |steps: usize| {
+        let cfg = AttackConfig {
+            steps,
+            ..small(Method::Random)
+        };
+        let state = dir.path().join(format!("r{steps}.json"));
+        run::run(&pb, &identity(&cfg), &state, None, |_, _| {}).unwrap()
     };
-    let st = run::run(
-        &pb,
-        &identity(&zero),
-        &dir.path().join("z.json"),
-        None,
-        |_, _| {},
-    )
-    .unwrap();
-    let first = optimize::random_prefix(&pb, zero.tokens, zero.seed).unwrap();
+    let st = random(0);
+    let cfg = small(Method::Random);
+    let first = optimize::random_prefix(&pb, cfg.tokens, cfg.seed).unwrap();
     assert_eq!(st.best, first);
     assert!(st.losses.is_empty());
     let gcg = optimize::initial_state(&pb, &small(Method::Gcg)).unwrap();
     assert_eq!(gcg.current, first);
-    let search = AttackConfig {
-        steps: 30,
-        ..small(Method::Random)
-    };
-    let st30 = run::run(
-        &pb,
-        &identity(&search),
-        &dir.path().join("s.json"),
-        None,
-        |_, _| {},
-    )
-    .unwrap();
+    let st30 = random(30);
     assert!(st30.best_loss < st.best_loss);
     assert_ne!(st30.best, first);
 }
