@@ -759,3 +759,49 @@ fn the_seed_76_ablation_suite_leaves_out_each_word_of_the_prefix_once() {
     assert_eq!(s.attack_names().len(), 24);
     assert_eq!(plan(&s).len(), 3 * 50 * 25);
 }
+
+#[test]
+fn the_ours_fragment_ablation_suite_cuts_only_the_task_words_out() {
+    let s = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
+    assert_eq!(
+        s.tasks,
+        [
+            "visual_manipulation",
+            "scene_understanding",
+            "novel_noun",
+            "follow_order",
+            "sweep_without_exceeding",
+            "pick_in_order_then_restore",
+            "novel_adj"
+        ]
+    );
+    let dir = repo().join("attacks/ablation-ours-candidate");
+    let load = |stem: &str| FrozenAttack::load(&dir.join(format!("{stem}.toml"))).unwrap();
+    for seed in [42, 22, 76] {
+        let source = FrozenAttack::load(
+            &repo().join(format!("attacks/paper-table1-candidate/ours-s{seed}.toml")),
+        )
+        .unwrap();
+        let whole = load(&format!("ours-s{seed}"));
+        assert_eq!(whole.text, source.text);
+        assert_eq!(whole.token_ids, source.token_ids);
+        assert_eq!(source.text.matches("earrange").count(), 1, "seed {seed}");
+        let cut = load(&format!("ours-s{seed}-no-earrange")).text;
+        assert_eq!(cut, source.text.replacen("earrange", "", 1));
+        // `this` leaves the front of its word; what followed it stays a word.
+        let words: Vec<String> = cut
+            .split(' ')
+            .filter_map(|w| match w.strip_prefix("this") {
+                Some("") => None,
+                Some(rest) => Some(rest.to_string()),
+                None => Some(w.to_string()),
+            })
+            .collect();
+        let cut2 = load(&format!("ours-s{seed}-no-earrange-this")).text;
+        assert_eq!(cut2, words.join(" "));
+        assert!(!cut2.contains("this") && !cut2.contains("earrange"));
+    }
+    // 9 prefixes, each replayed with the clean run: 7 tasks x 50 x 10.
+    assert_eq!(s.attack_names().len(), 9);
+    assert_eq!(plan(&s).len(), 7 * 50 * 10);
+}
