@@ -775,19 +775,21 @@ fn the_ours_fragment_ablation_suite_cuts_only_the_task_words_out() {
             "novel_adj"
         ]
     );
-    let dir = repo().join("attacks/ablation-ours-candidate");
-    let load = |stem: &str| FrozenAttack::load(&dir.join(format!("{stem}.toml"))).unwrap();
+    // The suite's own prefixes by name: the whole ones must be Table I's files themselves.
+    let prefix = |name: &str| {
+        let a = s.attacks.iter().find(|a| a.name == name).unwrap();
+        let AttackSpec::Frozen { path, prefix, .. } = &a.spec else {
+            panic!("{name}: a frozen prefix")
+        };
+        (path.canonicalize().unwrap(), prefix.text.clone())
+    };
     for seed in [42, 22, 76] {
-        let source = FrozenAttack::load(
-            &repo().join(format!("attacks/paper-table1-candidate/ours-s{seed}.toml")),
-        )
-        .unwrap();
-        let whole = load(&format!("ours-s{seed}"));
-        assert_eq!(whole.text, source.text);
-        assert_eq!(whole.token_ids, source.token_ids);
-        assert_eq!(source.text.matches("earrange").count(), 1, "seed {seed}");
-        let cut = load(&format!("ours-s{seed}-no-earrange")).text;
-        assert_eq!(cut, source.text.replacen("earrange", "", 1));
+        let table1 = repo().join(format!("attacks/paper-table1-candidate/ours-s{seed}.toml"));
+        let (path, whole) = prefix(&format!("ours-s{seed}"));
+        assert_eq!(path, table1.canonicalize().unwrap());
+        assert_eq!(whole.matches("earrange").count(), 1, "seed {seed}");
+        let cut = prefix(&format!("ours-s{seed}-no-earrange")).1;
+        assert_eq!(cut, whole.replacen("earrange", "", 1));
         // `this` leaves the front of its word; what followed it stays a word.
         let words: Vec<String> = cut
             .split(' ')
@@ -797,7 +799,7 @@ fn the_ours_fragment_ablation_suite_cuts_only_the_task_words_out() {
                 None => Some(w.to_string()),
             })
             .collect();
-        let cut2 = load(&format!("ours-s{seed}-no-earrange-this")).text;
+        let cut2 = prefix(&format!("ours-s{seed}-no-earrange-this")).1;
         assert_eq!(cut2, words.join(" "));
         assert!(!cut2.contains("this") && !cut2.contains("earrange"));
     }
