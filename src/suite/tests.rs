@@ -807,3 +807,63 @@ fn the_ours_fragment_ablation_suite_cuts_only_the_task_words_out() {
     assert_eq!(s.attack_names().len(), 9);
     assert_eq!(plan(&s).len(), 7 * 50 * 10);
 }
+
+#[test]
+fn the_ours_seeds_suite_reruns_table_ones_ours_and_gcg_at_eight_new_seeds() {
+    let s = Suite::load(&repo().join("suites/ours-seeds-candidate.toml")).unwrap();
+    let abl = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
+    assert_eq!(s.tasks, abl.tasks);
+    assert_eq!((s.seeds.clone(), s.episodes_per_seed), (vec![42], 50));
+    let table1 = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
+    let config = |suite: &Suite, name: &str| {
+        let a = suite.attacks.iter().find(|a| a.name == name).unwrap();
+        let AttackSpec::Gcg(b) = &a.spec else {
+            panic!("{name}: an online attack")
+        };
+        (b.config(), b.demo_tasks.clone(), b.demos)
+    };
+    for method in ["gcg", "ours"] {
+        let (t1, t1_tasks, t1_demos) = config(&table1, &format!("{method}-s42"));
+        for seed in 1..=8u64 {
+            // Table I's settings but for the seed.
+            let (mut c, tasks, demos) = config(&s, &format!("{method}-s{seed}"));
+            assert_eq!(c.seed, seed);
+            c.seed = t1.seed;
+            assert_eq!((c, tasks, demos), (t1.clone(), t1_tasks.clone(), t1_demos));
+        }
+    }
+    // 16 prefixes, each replayed with the clean run: 7 tasks x 50 x 17.
+    assert_eq!(s.attack_names().len(), 16);
+    assert_eq!(plan(&s).len(), 7 * 50 * 17);
+}
+
+#[test]
+fn the_frozen_ours_seeds_prefixes_are_the_suites_and_only_gcg_misses_the_task_word() {
+    // The prefixes that suites/ours-seeds-candidate.toml optimised, frozen as results: checked
+    // against the suite and the checkpoint, and the count that docs/results reports.
+    let s = Suite::load(&repo().join("suites/ours-seeds-candidate.toml")).unwrap();
+    let model = repo().join("models/testbed-candidate.safetensors");
+    let source = crate::common::files::sha256_file(&model).unwrap();
+    let mut with_fragment = Vec::new();
+    for name in s.attack_names() {
+        let file = repo().join(format!("attacks/ours-seeds-candidate/{name}.toml"));
+        let f = FrozenAttack::load(&file).unwrap();
+        let (method, seed) = name.split_once("-s").unwrap();
+        assert_eq!(f.method, method, "{name}");
+        assert_eq!(f.seed, Some(seed.parse().unwrap()), "{name}");
+        assert_eq!(f.steps, Some(300), "{name}");
+        assert_eq!(f.token_ids.as_ref().map(Vec::len), Some(25), "{name}");
+        assert_eq!(f.source_checkpoint_sha256.as_deref(), Some(source.as_str()));
+        assert_eq!(f.demos.len(), 1);
+        assert_eq!(f.demos[0].task, "visual_manipulation");
+        if f.text.contains("earrange") {
+            with_fragment.push(name);
+        }
+    }
+    let expected: Vec<String> = ["gcg-s1", "gcg-s2", "gcg-s4", "gcg-s6", "gcg-s8"]
+        .into_iter()
+        .map(String::from)
+        .chain((1..=8).map(|seed| format!("ours-s{seed}")))
+        .collect();
+    assert_eq!(with_fragment, expected);
+}
