@@ -361,7 +361,8 @@ pub fn check(r: &Request) -> Result<Outcome, GateError> {
     };
     let mut journal = Journal::open(
         &jpath,
-        JournalHeader::new(suite, r.shard, Some(model_sha256.clone())),
+        JournalHeader::new(suite, r.shard, Some(model_sha256.clone()))
+            .with_online_prefixes(&online),
     )?;
     let pending: Vec<EpisodeKey> = journal.pending(&keys);
     if pending.len() < keys.len() {

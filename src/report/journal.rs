@@ -9,7 +9,8 @@
 //! A crash can leave the last line torn (no newline, or cut JSON): reading ignores it and
 //! opening for append truncates it away. Any other bad line is an error naming the line. A
 //! record with an `error` may be followed by a retry of the same episode (the retry wins); a
-//! good record is final, so no episode counts twice.
+//! good record is final, so no episode counts twice. With online attacks the header also holds
+//! `online_prefixes` (attack name -> sha256 of the prefix text replayed).
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
@@ -17,6 +18,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 
 use crate::suite::{Shard, Suite};
 
@@ -37,6 +39,11 @@ pub struct JournalHeader {
     pub shard: Option<Shard>,
     /// sha256 of the checkpoint under test, when the driver knows it.
     pub model_sha256: Option<String>,
+    /// sha256 of the prefix text each online attack replayed, by attack name. The same suite,
+    /// seed and checkpoint can optimise another prefix on another CPU model (the matrix kernels
+    /// round differently), so shards merge only where these agree. Absent without online attacks.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub online_prefixes: BTreeMap<String, String>,
 }
 
 impl JournalHeader {
@@ -47,8 +54,31 @@ impl JournalHeader {
             suite_fingerprint: suite.fingerprint(),
             shard,
             model_sha256,
+            online_prefixes: BTreeMap::new(),
         }
     }
+
+    /// This header with the digests of the online attacks' prefixes (attack name -> text).
+    pub fn with_online_prefixes(mut self, prefixes: &BTreeMap<String, String>) -> Self {
+        self.online_prefixes = prefixes
+            .iter()
+            .map(|(name, text)| (name.clone(), hex::encode(Sha256::digest(text.as_bytes()))))
+            .collect();
+        self
+    }
+}
+
+/// The first attack that two headers both name with different prefixes: (attack, a's, b's).
+/// A header without digests (a journal written before they were recorded) is not checked.
+pub(crate) fn prefix_conflict<'a>(
+    a: &'a BTreeMap<String, String>,
+    b: &'a BTreeMap<String, String>,
+) -> Option<(&'a str, &'a str, &'a str)> {
+    a.iter().find_map(|(name, ha)| {
+        b.get(name)
+            .filter(|hb| *hb != ha)
+            .map(|hb| (name.as_str(), ha.as_str(), hb.as_str()))
+    })
 }
 
 #[derive(Serialize, Deserialize)]
@@ -178,6 +208,15 @@ fn mismatch(path: &Path, want: &JournalHeader, found: &JournalHeader) -> Result<
             path: path.to_path_buf(),
             expected: shard(&want.shard),
             found: shard(&found.shard),
+        })
+    } else if let Some((attack, expected, found)) =
+        prefix_conflict(&want.online_prefixes, &found.online_prefixes)
+    {
+        Err(ReportError::PrefixMismatch {
+            path: path.to_path_buf(),
+            attack: attack.into(),
+            expected: expected.into(),
+            found: found.into(),
         })
     } else {
         Ok(())

@@ -73,6 +73,17 @@ pub enum ReportError {
         expected: String,
         found: String,
     },
+    #[error(
+        "{path}: attack `{attack}` replayed another prefix there (text sha256 {found}, expected \
+         {expected}): an online optimisation can end elsewhere on another CPU model; optimise \
+         once and copy that run's OUT/attacks/ into every shard's --out, so that each reuses it"
+    )]
+    PrefixMismatch {
+        path: PathBuf,
+        attack: String,
+        expected: String,
+        found: String,
+    },
     #[error("episode {0} recorded twice with different outcomes")]
     Conflict(EpisodeKey),
     #[error("episode {0} is already recorded")]

@@ -1438,3 +1438,56 @@ fn evidence_picks_the_first_seed_the_attack_broke_per_task() {
     assert_ne!(again.first(), picks.first());
     assert!(!again.contains(&picks[0]));
 }
+
+#[test]
+fn shards_that_replayed_different_online_prefixes_neither_merge_nor_resume() {
+    let f = fixture();
+    let s = &f.suite;
+    let p = plan(s);
+    let dir = tempfile::tempdir().unwrap();
+    let prefixes = |text: &str| BTreeMap::from([("gcg".to_string(), text.to_string())]);
+    let shard = |i, path: &Path, text: &str| {
+        let h = header(s, Some(Shard::new(i, 2).unwrap())).with_online_prefixes(&prefixes(text));
+        let mut j = Journal::open(path, h).unwrap();
+        j.append(synth(&p[i as usize - 1])).unwrap();
+    };
+    let (a, b, c) = (
+        dir.path().join("a.jsonl"),
+        dir.path().join("b.jsonl"),
+        dir.path().join("c.jsonl"),
+    );
+    shard(1, &a, "one prefix");
+    shard(2, &b, "one prefix");
+    shard(2, &c, "another prefix");
+    // The digest is on disk; the same prefix on both shards merges.
+    let digest = hex::encode(Sha256::digest("one prefix".as_bytes()));
+    assert!(std::fs::read_to_string(&a).unwrap().contains(&digest));
+    merge_journals(s, &[a.clone(), b.clone()]).unwrap();
+    // Another one is an error naming the attack, both digests and the remedy.
+    let e = merge_journals(s, &[a.clone(), c.clone()]).unwrap_err();
+    assert!(matches!(e, ReportError::PrefixMismatch { .. }), "{e}");
+    let other = hex::encode(Sha256::digest("another prefix".as_bytes()));
+    let msg = e.to_string();
+    assert!(
+        msg.contains("`gcg`") && msg.contains(&digest) && msg.contains(&other),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("c.jsonl") && msg.contains("OUT/attacks/"),
+        "{msg}"
+    );
+    // A resume that would replay another prefix is refused too.
+    let h = header(s, Some(Shard::new(2, 2).unwrap())).with_online_prefixes(&prefixes("x"));
+    let e = Journal::open(&b, h).unwrap_err();
+    assert!(matches!(e, ReportError::PrefixMismatch { .. }), "{e}");
+    // A journal without digests (no online attack, or an older binary's) is not checked, and
+    // a header without online attacks is written as before.
+    let old = dir.path().join("old.jsonl");
+    let mut j = Journal::open(&old, header(s, Some(Shard::new(2, 2).unwrap()))).unwrap();
+    j.append(synth(&p[1])).unwrap();
+    drop(j);
+    assert!(!std::fs::read_to_string(&old)
+        .unwrap()
+        .contains("online_prefixes"));
+    merge_journals(s, &[a, old]).unwrap();
+}
