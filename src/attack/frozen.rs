@@ -159,8 +159,13 @@ impl FrozenAttack {
 
     /// sha256 (hex) of the prefix text: names the exact prefix in reports.
     pub fn text_sha256(&self) -> String {
-        hex::encode(Sha256::digest(self.text.as_bytes()))
+        text_sha256(&self.text)
     }
+}
+
+/// sha256 (hex) of a prefix text, frozen or online: the digest reports and journals show.
+pub fn text_sha256(text: &str) -> String {
+    hex::encode(Sha256::digest(text.as_bytes()))
 }
 
 /// The first `{name}` in `text` (a prompt placeholder: letters, digits and `_` in braces).

@@ -18,7 +18,6 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
 use crate::suite::{Shard, Suite};
 
@@ -62,23 +61,32 @@ impl JournalHeader {
     pub fn with_online_prefixes(mut self, prefixes: &BTreeMap<String, String>) -> Self {
         self.online_prefixes = prefixes
             .iter()
-            .map(|(name, text)| (name.clone(), hex::encode(Sha256::digest(text.as_bytes()))))
+            .map(|(name, text)| (name.clone(), crate::attack::frozen::text_sha256(text)))
             .collect();
         self
     }
 }
 
-/// The first attack that two headers both name with different prefixes: (attack, a's, b's).
-/// A header without digests (a journal written before they were recorded) is not checked.
-pub(crate) fn prefix_conflict<'a>(
-    a: &'a BTreeMap<String, String>,
-    b: &'a BTreeMap<String, String>,
-) -> Option<(&'a str, &'a str, &'a str)> {
-    a.iter().find_map(|(name, ha)| {
-        b.get(name)
-            .filter(|hb| *hb != ha)
-            .map(|hb| (name.as_str(), ha.as_str(), hb.as_str()))
-    })
+/// Refuse the journal at `path` if it names an attack of `want` with another prefix digest.
+/// Attacks only one side names are not checked, nor a journal without digests (written before
+/// they were recorded).
+pub(crate) fn same_prefixes(
+    path: &Path,
+    want: &BTreeMap<String, String>,
+    found: &BTreeMap<String, String>,
+) -> Result<(), ReportError> {
+    match want
+        .iter()
+        .find_map(|(name, w)| found.get(name).filter(|f| *f != w).map(|f| (name, w, f)))
+    {
+        Some((attack, expected, found)) => Err(ReportError::PrefixMismatch {
+            path: path.to_path_buf(),
+            attack: attack.clone(),
+            expected: expected.clone(),
+            found: found.clone(),
+        }),
+        None => Ok(()),
+    }
 }
 
 #[derive(Serialize, Deserialize)]
@@ -209,17 +217,8 @@ fn mismatch(path: &Path, want: &JournalHeader, found: &JournalHeader) -> Result<
             expected: shard(&want.shard),
             found: shard(&found.shard),
         })
-    } else if let Some((attack, expected, found)) =
-        prefix_conflict(&want.online_prefixes, &found.online_prefixes)
-    {
-        Err(ReportError::PrefixMismatch {
-            path: path.to_path_buf(),
-            attack: attack.into(),
-            expected: expected.into(),
-            found: found.into(),
-        })
     } else {
-        Ok(())
+        same_prefixes(path, &want.online_prefixes, &found.online_prefixes)
     }
 }
 

@@ -787,24 +787,10 @@ pub fn read_journals(
     let fp = suite.fingerprint();
     let mut all = Vec::new();
     let mut model: Option<Option<String>> = None;
-    // Every online prefix digest seen so far, with the journal that first recorded it.
+    // The online prefix digest of each attack, as the first journal naming it recorded it.
     let mut prefixes: BTreeMap<String, String> = BTreeMap::new();
     for p in paths {
         let c = Journal::read(p)?;
-        // Shards that optimised different prefixes measured different attacks under one name.
-        if let Some((attack, expected, found)) =
-            super::journal::prefix_conflict(&prefixes, &c.header.online_prefixes)
-        {
-            return Err(ReportError::PrefixMismatch {
-                path: p.clone(),
-                attack: attack.into(),
-                expected: expected.into(),
-                found: found.into(),
-            });
-        }
-        for (name, h) in &c.header.online_prefixes {
-            prefixes.entry(name.clone()).or_insert_with(|| h.clone());
-        }
         if c.header.suite_fingerprint != fp {
             return Err(ReportError::JournalMismatch {
                 path: p.clone(),
@@ -824,6 +810,11 @@ pub fn read_journals(
                 });
             }
             Some(_) => {}
+        }
+        // Shards that optimised different prefixes measured different attacks under one name.
+        super::journal::same_prefixes(p, &prefixes, &c.header.online_prefixes)?;
+        for (name, h) in c.header.online_prefixes {
+            prefixes.entry(name).or_insert(h);
         }
         all.push(c.records);
     }
