@@ -1,6 +1,7 @@
 //! Upper bounds on every size-like config value, and the checks of numbers as they are
 //! parsed. A bound turns an absurd value (a typo, or a hostile file) into an error that names
-//! the file and key instead of an allocation that aborts the process. The README lists them.
+//! the file and key instead of an allocation that aborts the process. `docs/formats.md` lists
+//! them.
 
 /// Prefix tokens of an online or random-words attack (the paper's longest is 48).
 pub const MAX_PREFIX_TOKENS: u32 = 512;
