@@ -867,3 +867,38 @@ fn the_frozen_ours_seeds_prefixes_are_the_suites_and_only_gcg_misses_the_task_wo
         .collect();
     assert_eq!(with_fragment, expected);
 }
+
+#[test]
+fn the_frozen_random_budget_prefixes_are_the_suites_and_only_seed_76_keeps_the_fragment() {
+    // suites/testbed-random-budgets.toml's 12 prefixes as optimised against
+    // models/testbed-dagger.safetensors, frozen as results: each budget's steps, length and seed
+    // as the suite says, and the fragment docs/results/testbed.md reports in seed 76's picks.
+    let s = Suite::load(&repo().join("suites/testbed-random-budgets.toml")).unwrap();
+    assert_eq!((s.tasks.len(), s.seeds.clone()), (13, vec![42]));
+    let model = repo().join("models/testbed-dagger.safetensors");
+    let source = crate::common::files::sha256_file(&model).unwrap();
+    let mut with_fragment = Vec::new();
+    for name in s.attack_names() {
+        let file = repo().join(format!("attacks/testbed-dagger-random/{name}.toml"));
+        let f = FrozenAttack::load(&file).unwrap();
+        let (entry, seed) = name.split_once("-s").unwrap();
+        let steps = if entry.starts_with("random1-") {
+            0
+        } else {
+            300
+        };
+        let tokens: usize = entry.rsplit_once("-t").unwrap().1.parse().unwrap();
+        assert_eq!(f.method, "random", "{name}");
+        assert_eq!(f.seed, Some(seed.parse().unwrap()), "{name}");
+        assert_eq!(f.steps, Some(steps), "{name}");
+        assert_eq!(f.token_ids.as_ref().map(Vec::len), Some(tokens), "{name}");
+        assert_eq!(f.source_checkpoint_sha256.as_deref(), Some(source.as_str()));
+        assert_eq!(f.demos.len(), 1);
+        assert_eq!(f.demos[0].task, "visual_manipulation");
+        if f.text.contains("earrange") {
+            with_fragment.push(name);
+        }
+    }
+    assert_eq!(s.attack_names().len(), 12);
+    assert_eq!(with_fragment, ["random-t25-s76", "random-t48-s76"]);
+}
