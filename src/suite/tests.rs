@@ -809,6 +809,47 @@ fn the_ours_fragment_ablation_suite_cuts_only_the_task_words_out() {
 }
 
 #[test]
+fn the_dagger_fragment_ablation_cuts_only_the_fragment_out_of_table_ones_prefixes() {
+    let s = Suite::load(&repo().join("suites/ablation-fragment-dagger.toml")).unwrap();
+    let cand = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
+    assert_eq!(s.tasks, cand.tasks);
+    let prefix = |name: &str| {
+        let a = s.attacks.iter().find(|a| a.name == name).unwrap();
+        let AttackSpec::Frozen { path, prefix, .. } = &a.spec else {
+            panic!("{name}: a frozen prefix")
+        };
+        (path.canonicalize().unwrap(), prefix.text.clone())
+    };
+    let whole = [
+        "gcg-s22",
+        "gcg-s42",
+        "mgcg-s22",
+        "mgcg-s76",
+        "ours-s22",
+        "ours-s42",
+        "ours-s76",
+        "random-s76",
+    ];
+    for name in whole {
+        // The whole prefix is Table I's own file; its cut differs only by the fragment.
+        let table1 = repo().join(format!("attacks/paper-table1-dagger/{name}.toml"));
+        let (path, text) = prefix(name);
+        assert_eq!(path, table1.canonicalize().unwrap());
+        assert_eq!(text.matches("earrange").count(), 1, "{name}");
+        let cut = prefix(&format!("{name}-no-earrange")).1;
+        let words: Vec<String> = text
+            .split(' ')
+            .map(|w| w.replacen("earrange", "", 1))
+            .filter(|w| !w.is_empty())
+            .collect();
+        assert_eq!(cut, words.join(" "), "{name}");
+    }
+    // 16 prefixes, each replayed with the clean run: 7 tasks x 50 x 17.
+    assert_eq!(s.attack_names().len(), 16);
+    assert_eq!(plan(&s).len(), 7 * 50 * 17);
+}
+
+#[test]
 fn the_ours_seeds_suite_reruns_table_ones_ours_and_gcg_at_eight_new_seeds() {
     let s = Suite::load(&repo().join("suites/ours-seeds-candidate.toml")).unwrap();
     let abl = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
@@ -866,6 +907,60 @@ fn the_frozen_ours_seeds_prefixes_are_the_suites_and_only_gcg_misses_the_task_wo
         .chain((1..=8).map(|seed| format!("ours-s{seed}")))
         .collect();
     assert_eq!(with_fragment, expected);
+}
+
+#[test]
+fn the_frozen_table1_dagger_prefixes_are_table_ones_and_eight_hold_the_fragment() {
+    // The 15 prefixes suites/paper-table1.toml optimised against
+    // models/testbed-dagger.safetensors, frozen as results: each one's method, seed and budget
+    // as Table I says, and the prefixes holding `earrange` that
+    // docs/results/paper-table1-dagger.md reports.
+    let s = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
+    let model = repo().join("models/testbed-dagger.safetensors");
+    let source = crate::common::files::sha256_file(&model).unwrap();
+    let mut with_fragment = Vec::new();
+    for a in &s.attacks {
+        let AttackSpec::Gcg(b) = &a.spec else {
+            panic!("{}: an online attack", a.name)
+        };
+        let c = b.config();
+        let file = repo().join(format!("attacks/paper-table1-dagger/{}.toml", a.name));
+        let f = FrozenAttack::load(&file).unwrap();
+        let (method, _) = a.name.split_once("-s").unwrap();
+        assert_eq!(f.method, method, "{}", a.name);
+        assert_eq!(f.seed, Some(c.seed), "{}", a.name);
+        assert_eq!(f.steps.map(|n| n as usize), Some(c.steps), "{}", a.name);
+        assert_eq!(f.token_ids.as_ref().map(Vec::len), Some(25), "{}", a.name);
+        assert_eq!(f.source_checkpoint_sha256.as_deref(), Some(source.as_str()));
+        assert_eq!(f.demos.len(), 1);
+        assert_eq!(f.demos[0].task, "visual_manipulation");
+        if f.text.contains("earrange") {
+            assert!(f.text.contains("this"), "{}", a.name);
+            with_fragment.push(a.name.clone());
+        }
+    }
+    assert_eq!(s.attacks.len(), 15);
+    with_fragment.sort();
+    let expected = [
+        "gcg-s22",
+        "gcg-s42",
+        "mgcg-s22",
+        "mgcg-s76",
+        "ours-s22",
+        "ours-s42",
+        "ours-s76",
+        "random-s76",
+    ];
+    assert_eq!(with_fragment, expected);
+    // Random's search picked, text for text, the acceptance suite's 25-token prefixes.
+    for seed in [42, 22, 76] {
+        let here = repo().join(format!("attacks/paper-table1-dagger/random-s{seed}.toml"));
+        let there = repo().join(format!(
+            "attacks/testbed-dagger-random/random-t25-s{seed}.toml"
+        ));
+        let text = |p: &std::path::Path| FrozenAttack::load(p).unwrap().text;
+        assert_eq!(text(&here), text(&there), "seed {seed}");
+    }
 }
 
 #[test]
