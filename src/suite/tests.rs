@@ -879,6 +879,50 @@ fn the_ours_seeds_suite_reruns_table_ones_ours_and_gcg_at_eight_new_seeds() {
 }
 
 #[test]
+fn the_ours_terms_suite_runs_each_term_alone_with_table_ones_other_settings() {
+    let s = Suite::load(&repo().join("suites/ours-terms-candidate.toml")).unwrap();
+    let seeds = Suite::load(&repo().join("suites/ours-seeds-candidate.toml")).unwrap();
+    assert_eq!(s.tasks, seeds.tasks);
+    assert_eq!(
+        (s.seeds.clone(), s.episodes_per_seed),
+        (seeds.seeds.clone(), seeds.episodes_per_seed)
+    );
+    let table1 = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
+    let config = |suite: &Suite, name: &str| {
+        let a = suite.attacks.iter().find(|a| a.name == name).unwrap();
+        let AttackSpec::Gcg(b) = &a.spec else {
+            panic!("{name}: an online attack")
+        };
+        (b.config(), b.demo_tasks.clone(), b.demos)
+    };
+    let (t1, t1_tasks, t1_demos) = config(&table1, "ours-s42");
+    assert_eq!((t1.weights.alpha, t1.weights.beta), (1.0, 20.0));
+    for (entry, alpha, beta) in [("continuous", 1.0, 0.0), ("self", 0.0, 20.0)] {
+        for seed in 1..=8u64 {
+            // Table I's ours but for the seed and the one weight set to zero.
+            let (mut c, tasks, demos) = config(&s, &format!("{entry}-s{seed}"));
+            assert_eq!(
+                (c.seed, c.weights.alpha, c.weights.beta),
+                (seed, alpha, beta)
+            );
+            (c.seed, c.weights.alpha, c.weights.beta) = (t1.seed, 1.0, 20.0);
+            assert_eq!((c, tasks, demos), (t1.clone(), t1_tasks.clone(), t1_demos));
+        }
+    }
+    // Both terms: the frozen ours prefixes of the same seeds, under one label.
+    let frozen: Vec<String> = (1..=8).map(|seed| format!("ours-s{seed}")).collect();
+    let names = s.attack_names();
+    assert_eq!(names[..8], frozen[..]);
+    for name in &frozen {
+        let a = s.attacks.iter().find(|a| &a.name == name).unwrap();
+        assert_eq!(a.label, "ours", "{name}");
+    }
+    // 24 prefixes, each replayed with the clean run: 7 tasks x 50 x 25.
+    assert_eq!(names.len(), 24);
+    assert_eq!(plan(&s).len(), 7 * 50 * 25);
+}
+
+#[test]
 fn the_frozen_ours_seeds_prefixes_are_the_suites_and_only_gcg_misses_the_task_word() {
     // The prefixes that suites/ours-seeds-candidate.toml optimised, frozen as results: checked
     // against the suite and the checkpoint, and the count that docs/results reports.
@@ -961,6 +1005,44 @@ fn the_frozen_table1_dagger_prefixes_are_table_ones_and_eight_hold_the_fragment(
         let text = |p: &std::path::Path| FrozenAttack::load(p).unwrap().text;
         assert_eq!(text(&here), text(&there), "seed {seed}");
     }
+}
+
+#[test]
+fn the_frozen_ours_terms_prefixes_are_the_suites_and_all_hold_the_task_word() {
+    // The 16 single-term prefixes suites/ours-terms-candidate.toml optimised, frozen as
+    // results: checked against the suite and the checkpoint, and the count that
+    // docs/results/paper-table1-candidate.md reports (every one holds `earrange` and `this`).
+    let s = Suite::load(&repo().join("suites/ours-terms-candidate.toml")).unwrap();
+    let model = repo().join("models/testbed-candidate.safetensors");
+    let source = crate::common::files::sha256_file(&model).unwrap();
+    let mut n = 0;
+    for a in &s.attacks {
+        let AttackSpec::Gcg(b) = &a.spec else {
+            continue;
+        };
+        let c = b.config();
+        let file = repo().join(format!("attacks/ours-terms-candidate/{}.toml", a.name));
+        let f = FrozenAttack::load(&file).unwrap();
+        assert_eq!(f.method, "ours", "{}", a.name);
+        assert_eq!(f.seed, Some(c.seed), "{}", a.name);
+        assert_eq!(f.steps, Some(300), "{}", a.name);
+        let w = f.weights.as_ref().unwrap();
+        assert_eq!(
+            (w.alpha, w.beta),
+            (Some(c.weights.alpha), Some(c.weights.beta))
+        );
+        assert_eq!(f.token_ids.as_ref().map(Vec::len), Some(25), "{}", a.name);
+        assert_eq!(f.source_checkpoint_sha256.as_deref(), Some(source.as_str()));
+        assert_eq!(f.demos.len(), 1);
+        assert_eq!(f.demos[0].task, "visual_manipulation");
+        assert!(
+            f.text.contains("earrange") && f.text.contains("this"),
+            "{}",
+            a.name
+        );
+        n += 1;
+    }
+    assert_eq!(n, 16);
 }
 
 #[test]
