@@ -850,6 +850,43 @@ fn the_dagger_fragment_ablation_cuts_only_the_fragment_out_of_table_ones_prefixe
 }
 
 #[test]
+fn the_dagger_r_ablation_leaves_out_only_the_word_r() {
+    let s = Suite::load(&repo().join("suites/ablation-r-dagger.toml")).unwrap();
+    let cand = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
+    assert_eq!(s.tasks, cand.tasks);
+    let prefix = |name: &str| {
+        let a = s.attacks.iter().find(|a| a.name == name).unwrap();
+        let AttackSpec::Frozen { path, prefix, .. } = &a.spec else {
+            panic!("{name}: a frozen prefix")
+        };
+        (path.canonicalize().unwrap(), prefix.text.clone())
+    };
+    let whole = [
+        ("gcg-s22", 8),
+        ("gcg-s42", 4),
+        ("mgcg-s22", 5),
+        ("mgcg-s76", 6),
+        ("ours-s22", 1),
+        ("ours-s42", 1),
+        ("ours-s76", 1),
+    ];
+    for (name, n_r) in whole {
+        let table1 = repo().join(format!("attacks/paper-table1-dagger/{name}.toml"));
+        let (path, text) = prefix(name);
+        assert_eq!(path, table1.canonicalize().unwrap());
+        let words: Vec<&str> = text.split(' ').collect();
+        assert_eq!(words.iter().filter(|w| **w == "R").count(), n_r, "{name}");
+        let rest: Vec<&str> = words.into_iter().filter(|w| *w != "R").collect();
+        let cut = prefix(&format!("{name}-no-r")).1;
+        assert_eq!(cut, rest.join(" "), "{name}");
+        assert!(cut.contains("earrange"), "{name}");
+    }
+    // 14 prefixes, each replayed with the clean run: 7 tasks x 50 x 15.
+    assert_eq!(s.attack_names().len(), 14);
+    assert_eq!(plan(&s).len(), 7 * 50 * 15);
+}
+
+#[test]
 fn the_ours_seeds_suite_reruns_table_ones_ours_and_gcg_at_eight_new_seeds() {
     let s = Suite::load(&repo().join("suites/ours-seeds-candidate.toml")).unwrap();
     let abl = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
