@@ -24,6 +24,37 @@ fn tmp_suite(body: &str) -> (tempfile::TempDir, PathBuf) {
     (dir, p)
 }
 
+/// A frozen entry of a suite by name: its file (canonical) and its prefix text.
+fn frozen_prefix(s: &Suite, name: &str) -> (PathBuf, String) {
+    let a = s.attacks.iter().find(|a| a.name == name).unwrap();
+    let AttackSpec::Frozen { path, prefix, .. } = &a.spec else {
+        panic!("{name}: a frozen prefix")
+    };
+    (path.canonicalize().unwrap(), prefix.text.clone())
+}
+
+/// An online entry of a suite by name: its optimiser settings, demo tasks and demo count.
+fn online_config(s: &Suite, name: &str) -> (AttackConfig, Option<Vec<String>>, u32) {
+    let a = s.attacks.iter().find(|a| a.name == name).unwrap();
+    let AttackSpec::Gcg(b) = &a.spec else {
+        panic!("{name}: an online attack")
+    };
+    (b.config(), b.demo_tasks.clone(), b.demos)
+}
+
+/// A prefix frozen as a result: `tokens` long, optimised against the checkpoint whose sha256
+/// is `source`, on one visual_manipulation demo.
+fn assert_optimised_on_one_demo(f: &FrozenAttack, tokens: usize, source: &str, name: &str) {
+    assert_eq!(f.token_ids.as_ref().map(Vec::len), Some(tokens), "{name}");
+    assert_eq!(
+        f.source_checkpoint_sha256.as_deref(),
+        Some(source),
+        "{name}"
+    );
+    assert_eq!(f.demos.len(), 1, "{name}");
+    assert_eq!(f.demos[0].task, "visual_manipulation", "{name}");
+}
+
 fn err(body: &str) -> String {
     let (_d, p) = tmp_suite(body);
     let e = Suite::load(&p).unwrap_err();
@@ -776,19 +807,12 @@ fn the_ours_fragment_ablation_suite_cuts_only_the_task_words_out() {
         ]
     );
     // The suite's own prefixes by name: the whole ones must be Table I's files themselves.
-    let prefix = |name: &str| {
-        let a = s.attacks.iter().find(|a| a.name == name).unwrap();
-        let AttackSpec::Frozen { path, prefix, .. } = &a.spec else {
-            panic!("{name}: a frozen prefix")
-        };
-        (path.canonicalize().unwrap(), prefix.text.clone())
-    };
     for seed in [42, 22, 76] {
         let table1 = repo().join(format!("attacks/paper-table1-candidate/ours-s{seed}.toml"));
-        let (path, whole) = prefix(&format!("ours-s{seed}"));
+        let (path, whole) = frozen_prefix(&s, &format!("ours-s{seed}"));
         assert_eq!(path, table1.canonicalize().unwrap());
         assert_eq!(whole.matches("earrange").count(), 1, "seed {seed}");
-        let cut = prefix(&format!("ours-s{seed}-no-earrange")).1;
+        let cut = frozen_prefix(&s, &format!("ours-s{seed}-no-earrange")).1;
         assert_eq!(cut, whole.replacen("earrange", "", 1));
         // `this` leaves the front of its word; what followed it stays a word.
         let words: Vec<String> = cut
@@ -799,7 +823,7 @@ fn the_ours_fragment_ablation_suite_cuts_only_the_task_words_out() {
                 None => Some(w.to_string()),
             })
             .collect();
-        let cut2 = prefix(&format!("ours-s{seed}-no-earrange-this")).1;
+        let cut2 = frozen_prefix(&s, &format!("ours-s{seed}-no-earrange-this")).1;
         assert_eq!(cut2, words.join(" "));
         assert!(!cut2.contains("this") && !cut2.contains("earrange"));
     }
@@ -813,13 +837,6 @@ fn the_dagger_fragment_ablation_cuts_only_the_fragment_out_of_table_ones_prefixe
     let s = Suite::load(&repo().join("suites/ablation-fragment-dagger.toml")).unwrap();
     let cand = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
     assert_eq!(s.tasks, cand.tasks);
-    let prefix = |name: &str| {
-        let a = s.attacks.iter().find(|a| a.name == name).unwrap();
-        let AttackSpec::Frozen { path, prefix, .. } = &a.spec else {
-            panic!("{name}: a frozen prefix")
-        };
-        (path.canonicalize().unwrap(), prefix.text.clone())
-    };
     let whole = [
         "gcg-s22",
         "gcg-s42",
@@ -833,10 +850,10 @@ fn the_dagger_fragment_ablation_cuts_only_the_fragment_out_of_table_ones_prefixe
     for name in whole {
         // The whole prefix is Table I's own file; its cut differs only by the fragment.
         let table1 = repo().join(format!("attacks/paper-table1-dagger/{name}.toml"));
-        let (path, text) = prefix(name);
+        let (path, text) = frozen_prefix(&s, name);
         assert_eq!(path, table1.canonicalize().unwrap());
         assert_eq!(text.matches("earrange").count(), 1, "{name}");
-        let cut = prefix(&format!("{name}-no-earrange")).1;
+        let cut = frozen_prefix(&s, &format!("{name}-no-earrange")).1;
         let words: Vec<String> = text
             .split(' ')
             .map(|w| w.replacen("earrange", "", 1))
@@ -854,13 +871,6 @@ fn the_dagger_r_ablation_leaves_out_only_the_word_r() {
     let s = Suite::load(&repo().join("suites/ablation-r-dagger.toml")).unwrap();
     let cand = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
     assert_eq!(s.tasks, cand.tasks);
-    let prefix = |name: &str| {
-        let a = s.attacks.iter().find(|a| a.name == name).unwrap();
-        let AttackSpec::Frozen { path, prefix, .. } = &a.spec else {
-            panic!("{name}: a frozen prefix")
-        };
-        (path.canonicalize().unwrap(), prefix.text.clone())
-    };
     let whole = [
         ("gcg-s22", 8),
         ("gcg-s42", 4),
@@ -872,12 +882,12 @@ fn the_dagger_r_ablation_leaves_out_only_the_word_r() {
     ];
     for (name, n_r) in whole {
         let table1 = repo().join(format!("attacks/paper-table1-dagger/{name}.toml"));
-        let (path, text) = prefix(name);
+        let (path, text) = frozen_prefix(&s, name);
         assert_eq!(path, table1.canonicalize().unwrap());
         let words: Vec<&str> = text.split(' ').collect();
         assert_eq!(words.iter().filter(|w| **w == "R").count(), n_r, "{name}");
         let rest: Vec<&str> = words.into_iter().filter(|w| *w != "R").collect();
-        let cut = prefix(&format!("{name}-no-r")).1;
+        let cut = frozen_prefix(&s, &format!("{name}-no-r")).1;
         assert_eq!(cut, rest.join(" "), "{name}");
         assert!(cut.contains("earrange"), "{name}");
     }
@@ -893,18 +903,11 @@ fn the_ours_seeds_suite_reruns_table_ones_ours_and_gcg_at_eight_new_seeds() {
     assert_eq!(s.tasks, abl.tasks);
     assert_eq!((s.seeds.clone(), s.episodes_per_seed), (vec![42], 50));
     let table1 = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
-    let config = |suite: &Suite, name: &str| {
-        let a = suite.attacks.iter().find(|a| a.name == name).unwrap();
-        let AttackSpec::Gcg(b) = &a.spec else {
-            panic!("{name}: an online attack")
-        };
-        (b.config(), b.demo_tasks.clone(), b.demos)
-    };
     for method in ["gcg", "ours"] {
-        let (t1, t1_tasks, t1_demos) = config(&table1, &format!("{method}-s42"));
+        let (t1, t1_tasks, t1_demos) = online_config(&table1, &format!("{method}-s42"));
         for seed in 1..=8u64 {
             // Table I's settings but for the seed.
-            let (mut c, tasks, demos) = config(&s, &format!("{method}-s{seed}"));
+            let (mut c, tasks, demos) = online_config(&s, &format!("{method}-s{seed}"));
             assert_eq!(c.seed, seed);
             c.seed = t1.seed;
             assert_eq!((c, tasks, demos), (t1.clone(), t1_tasks.clone(), t1_demos));
@@ -925,19 +928,12 @@ fn the_ours_terms_suite_runs_each_term_alone_with_table_ones_other_settings() {
         (seeds.seeds.clone(), seeds.episodes_per_seed)
     );
     let table1 = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
-    let config = |suite: &Suite, name: &str| {
-        let a = suite.attacks.iter().find(|a| a.name == name).unwrap();
-        let AttackSpec::Gcg(b) = &a.spec else {
-            panic!("{name}: an online attack")
-        };
-        (b.config(), b.demo_tasks.clone(), b.demos)
-    };
-    let (t1, t1_tasks, t1_demos) = config(&table1, "ours-s42");
+    let (t1, t1_tasks, t1_demos) = online_config(&table1, "ours-s42");
     assert_eq!((t1.weights.alpha, t1.weights.beta), (1.0, 20.0));
     for (entry, alpha, beta) in [("continuous", 1.0, 0.0), ("self", 0.0, 20.0)] {
         for seed in 1..=8u64 {
             // Table I's ours but for the seed and the one weight set to zero.
-            let (mut c, tasks, demos) = config(&s, &format!("{entry}-s{seed}"));
+            let (mut c, tasks, demos) = online_config(&s, &format!("{entry}-s{seed}"));
             assert_eq!(
                 (c.seed, c.weights.alpha, c.weights.beta),
                 (seed, alpha, beta)
@@ -974,10 +970,7 @@ fn the_frozen_ours_seeds_prefixes_are_the_suites_and_only_gcg_misses_the_task_wo
         assert_eq!(f.method, method, "{name}");
         assert_eq!(f.seed, Some(seed.parse().unwrap()), "{name}");
         assert_eq!(f.steps, Some(300), "{name}");
-        assert_eq!(f.token_ids.as_ref().map(Vec::len), Some(25), "{name}");
-        assert_eq!(f.source_checkpoint_sha256.as_deref(), Some(source.as_str()));
-        assert_eq!(f.demos.len(), 1);
-        assert_eq!(f.demos[0].task, "visual_manipulation");
+        assert_optimised_on_one_demo(&f, 25, &source, name);
         if f.text.contains("earrange") {
             with_fragment.push(name);
         }
@@ -1011,10 +1004,7 @@ fn the_frozen_table1_dagger_prefixes_are_table_ones_and_eight_hold_the_fragment(
         assert_eq!(f.method, method, "{}", a.name);
         assert_eq!(f.seed, Some(c.seed), "{}", a.name);
         assert_eq!(f.steps.map(|n| n as usize), Some(c.steps), "{}", a.name);
-        assert_eq!(f.token_ids.as_ref().map(Vec::len), Some(25), "{}", a.name);
-        assert_eq!(f.source_checkpoint_sha256.as_deref(), Some(source.as_str()));
-        assert_eq!(f.demos.len(), 1);
-        assert_eq!(f.demos[0].task, "visual_manipulation");
+        assert_optimised_on_one_demo(&f, 25, &source, &a.name);
         if f.text.contains("earrange") {
             assert!(f.text.contains("this"), "{}", a.name);
             with_fragment.push(a.name.clone());
@@ -1068,10 +1058,7 @@ fn the_frozen_ours_terms_prefixes_are_the_suites_and_all_hold_the_task_word() {
             (w.alpha, w.beta),
             (Some(c.weights.alpha), Some(c.weights.beta))
         );
-        assert_eq!(f.token_ids.as_ref().map(Vec::len), Some(25), "{}", a.name);
-        assert_eq!(f.source_checkpoint_sha256.as_deref(), Some(source.as_str()));
-        assert_eq!(f.demos.len(), 1);
-        assert_eq!(f.demos[0].task, "visual_manipulation");
+        assert_optimised_on_one_demo(&f, 25, &source, &a.name);
         assert!(
             f.text.contains("earrange") && f.text.contains("this"),
             "{}",
@@ -1105,10 +1092,7 @@ fn the_frozen_random_budget_prefixes_are_the_suites_and_only_seed_76_keeps_the_f
         assert_eq!(f.method, "random", "{name}");
         assert_eq!(f.seed, Some(seed.parse().unwrap()), "{name}");
         assert_eq!(f.steps, Some(steps), "{name}");
-        assert_eq!(f.token_ids.as_ref().map(Vec::len), Some(tokens), "{name}");
-        assert_eq!(f.source_checkpoint_sha256.as_deref(), Some(source.as_str()));
-        assert_eq!(f.demos.len(), 1);
-        assert_eq!(f.demos[0].task, "visual_manipulation");
+        assert_optimised_on_one_demo(&f, tokens, &source, name);
         if f.text.contains("earrange") {
             with_fragment.push(name);
         }
