@@ -4,7 +4,7 @@
 
 use super::demo::Demo;
 use super::frozen::{DemoRef, FrozenAttack, FrozenWeights};
-use super::objective::{ObjectiveWeights, Similarity};
+use super::objective::ObjectiveWeights;
 use super::optimize::Problem;
 use super::run::{self, RunIdentity};
 use super::vocab::{prefix_text, CandidateVocab};
@@ -272,13 +272,7 @@ pub fn optimise(o: &Optimise) -> Result<FrozenAttack, AttackError> {
             beta: Some(w.beta),
             gamma: Some(w.gamma),
             delta: Some(w.delta),
-            similarity: Some(
-                match w.similarity {
-                    Similarity::Cosine => "cosine",
-                    Similarity::NegSqL2 => "neg_sq_l2",
-                }
-                .into(),
-            ),
+            similarity: Some(w.similarity.name().into()),
         }),
         source_checkpoint_sha256: Some(id.model_sha256.clone()),
         demos: demos

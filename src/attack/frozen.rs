@@ -26,6 +26,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::attack::optimize::AttackConfig;
 use crate::common::config::{self, ConfigError};
 
 /// Weights of the objective terms the prefix was optimised with (all optional).
@@ -161,6 +162,67 @@ impl FrozenAttack {
     pub fn text_sha256(&self) -> String {
         text_sha256(&self.text)
     }
+
+    /// How this file's recorded provenance differs from an optimisation of `cfg` on `demos`,
+    /// if it does: `check` reuses a prefix its output directory holds only when it is the one
+    /// the suite entry would optimise, so a file left by a run of other settings (or copied
+    /// in) is never replayed under the entry's name. A `time_limited` entry may have stopped
+    /// before its last step. Batch, top-k, momentum and learning rate are not in the file.
+    pub fn differs_from(
+        &self,
+        cfg: &AttackConfig,
+        demos: &[DemoRef],
+        time_limited: bool,
+    ) -> Option<String> {
+        let mut d = Vec::new();
+        if self.method != cfg.method.name() {
+            d.push(format!(
+                "method `{}`, not `{}`",
+                self.method,
+                cfg.method.name()
+            ));
+        }
+        match &self.token_ids {
+            Some(ids) if ids.len() == cfg.tokens => {}
+            Some(ids) => d.push(format!("{} tokens, not {}", ids.len(), cfg.tokens)),
+            None => d.push("no token_ids".into()),
+        }
+        match self.seed {
+            Some(s) if s == cfg.seed => {}
+            Some(s) => d.push(format!("seed {s}, not {}", cfg.seed)),
+            None => d.push("no seed".into()),
+        }
+        match self.steps.map(|s| s as usize) {
+            Some(s) if s == cfg.steps || (time_limited && s < cfg.steps) => {}
+            Some(s) => d.push(format!("{s} steps, not {}", cfg.steps)),
+            None => d.push("no steps".into()),
+        }
+        let w = &cfg.weights;
+        let want = FrozenWeights {
+            alpha: Some(w.alpha),
+            beta: Some(w.beta),
+            gamma: Some(w.gamma),
+            delta: Some(w.delta),
+            similarity: Some(w.similarity.name().into()),
+        };
+        if self.weights.as_ref() != Some(&want) {
+            d.push("other objective weights".into());
+        }
+        if self.demos != demos {
+            let names = |v: &[DemoRef]| {
+                v.iter()
+                    .map(|r| format!("{} {}", r.task, r.seed))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            d.push(format!(
+                "demos [{}], not [{}]",
+                names(&self.demos),
+                names(demos)
+            ));
+        }
+        (!d.is_empty()).then(|| d.join("; "))
+    }
 }
 
 /// sha256 (hex) of a prefix text, frozen or online: the digest reports and journals show.
@@ -244,6 +306,122 @@ created = "2025-01-01T00:00:00Z"
         assert!(parse("method = \"gcg\"\ntext = \"{ } {a-b} x{\"\n").is_ok());
         let e = parse("text = \"a\"\n").unwrap_err();
         assert!(e.to_string().contains("method"), "{e}");
+    }
+
+    fn vm(seed: u64) -> Vec<DemoRef> {
+        vec![DemoRef {
+            task: "visual_manipulation".into(),
+            seed,
+        }]
+    }
+
+    #[test]
+    fn committed_table1_prefixes_are_what_their_entries_optimise() {
+        // The frozen Table I prefixes are reused by suites with the same entries (the length
+        // figure's 25-token rows): each must match the paper's settings for its method.
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("attacks/paper-table1-dagger");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            let f = FrozenAttack::load(&p).unwrap();
+            let method = <crate::attack::optimize::Method as clap::ValueEnum>::value_variants()
+                .iter()
+                .copied()
+                .find(|m| m.name() == f.method)
+                .unwrap();
+            let mut cfg = AttackConfig::paper(method);
+            let stem = p.file_stem().unwrap().to_str().unwrap();
+            cfg.seed = stem.rsplit_once("-s").unwrap().1.parse().unwrap();
+            assert_eq!(
+                f.differs_from(&cfg, &vm(9_000_000_000), false),
+                None,
+                "{stem}"
+            );
+            n += 1;
+        }
+        assert_eq!(n, 15);
+    }
+
+    #[test]
+    fn a_prefix_of_other_settings_names_each_difference() {
+        let mut cfg = AttackConfig::paper(crate::attack::optimize::Method::Ours);
+        cfg.tokens = 2;
+        cfg.steps = 300;
+        let w = &cfg.weights;
+        let f = FrozenAttack {
+            text: "a b".into(),
+            method: "ours".into(),
+            note: None,
+            token_ids: Some(vec![1, 2]),
+            tokenizer_sha256: None,
+            objective: None,
+            weights: Some(FrozenWeights {
+                alpha: Some(w.alpha),
+                beta: Some(w.beta),
+                gamma: Some(w.gamma),
+                delta: Some(w.delta),
+                similarity: Some("cosine".into()),
+            }),
+            source_checkpoint_sha256: None,
+            demos: vm(9),
+            steps: Some(300),
+            seed: Some(42),
+            final_loss: None,
+            created: None,
+        };
+        assert_eq!(f.differs_from(&cfg, &vm(9), false), None);
+        let diff = |g: &dyn Fn(&mut AttackConfig), demos: u64, limited: bool| {
+            let mut c = cfg.clone();
+            g(&mut c);
+            f.differs_from(&c, &vm(demos), limited)
+        };
+        let one = |s: &str| Some(s.to_string());
+        assert_eq!(diff(&|c| c.tokens = 3, 9, false), one("2 tokens, not 3"));
+        assert_eq!(diff(&|c| c.seed = 22, 9, false), one("seed 42, not 22"));
+        assert_eq!(
+            diff(
+                &|c| c.method = crate::attack::optimize::Method::Gcg,
+                9,
+                false
+            ),
+            one("method `ours`, not `gcg`")
+        );
+        assert_eq!(
+            diff(&|c| c.steps = 301, 9, false),
+            one("300 steps, not 301")
+        );
+        // A time-limited entry may stop early, never run longer.
+        assert_eq!(diff(&|c| c.steps = 301, 9, true), None);
+        assert_eq!(diff(&|c| c.steps = 299, 9, true), one("300 steps, not 299"));
+        assert_eq!(
+            diff(&|c| c.weights.beta = 0.0, 9, false),
+            one("other objective weights")
+        );
+        assert_eq!(
+            diff(&|_| {}, 10, false),
+            one("demos [visual_manipulation 9], not [visual_manipulation 10]")
+        );
+        // Every difference at once, in one message.
+        assert_eq!(
+            diff(
+                &|c| {
+                    c.tokens = 3;
+                    c.seed = 1
+                },
+                9,
+                false
+            ),
+            one("2 tokens, not 3; seed 42, not 1")
+        );
+        let bare = FrozenAttack {
+            token_ids: None,
+            steps: None,
+            ..f.clone()
+        };
+        assert_eq!(
+            bare.differs_from(&cfg, &vm(9), false),
+            one("no token_ids; no steps")
+        );
     }
 
     #[test]

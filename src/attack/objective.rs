@@ -24,6 +24,14 @@ pub enum Similarity {
 }
 
 impl Similarity {
+    /// The name files and suites use (the serde name).
+    pub fn name(self) -> &'static str {
+        match self {
+            Similarity::Cosine => "cosine",
+            Similarity::NegSqL2 => "neg_sq_l2",
+        }
+    }
+
     /// Similarity per position (last dim reduced), broadcasting `b` against `a`.
     pub fn apply(self, a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
         match self {

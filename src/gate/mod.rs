@@ -87,6 +87,8 @@ fn online_prefixes(r: &Request, model_sha256: &str) -> Result<BTreeMap<String, S
         };
         let dir = r.out.join("attacks");
         let file = dir.join(format!("{}.toml", at.name));
+        let demo_tasks = b.demo_tasks.as_ref().unwrap_or(&suite.tasks);
+        let cfg = b.config();
         if let Ok(f) = crate::attack::frozen::FrozenAttack::load(&file) {
             if f.source_checkpoint_sha256.as_deref() != Some(model_sha256) {
                 return Err(GateError::Invalid(format!(
@@ -94,12 +96,28 @@ fn online_prefixes(r: &Request, model_sha256: &str) -> Result<BTreeMap<String, S
                     file.display()
                 )));
             }
+            let want: Vec<_> = demo_tasks
+                .iter()
+                .flat_map(|t| {
+                    (0..u64::from(b.demos)).map(|i| crate::attack::frozen::DemoRef {
+                        task: t.clone(),
+                        seed: GCG_DEMO_SEED + i,
+                    })
+                })
+                .collect();
+            if let Some(d) = f.differs_from(&cfg, &want, b.time_limit_s.is_some()) {
+                return Err(GateError::Invalid(format!(
+                    "{} is not the prefix attack `{}` would optimise ({d}): delete it or \
+                     choose another --out",
+                    file.display(),
+                    at.name
+                )));
+            }
             eprintln!("attack `{}`: reusing {}", at.name, file.display());
             out.insert(at.name.clone(), f.text);
             continue;
         }
         let demo_dir = dir.join(format!("{}-demos", at.name));
-        let demo_tasks = b.demo_tasks.as_ref().unwrap_or(&suite.tasks);
         let rec = crate::agent::demos::record(
             demo_tasks,
             u64::from(b.demos),
@@ -121,7 +139,6 @@ fn online_prefixes(r: &Request, model_sha256: &str) -> Result<BTreeMap<String, S
                     .map(|i| crate::env::pool::demo_path(&demo_dir, t, GCG_DEMO_SEED + i))
             })
             .collect();
-        let cfg = b.config();
         eprintln!(
             "attack `{}`: {} on {} demos, {} steps{}",
             at.name,

@@ -327,6 +327,21 @@ fn online_gcg_is_optimised_frozen_into_the_output_and_reused_on_resume() {
         std::fs::read_to_string(out.join("report.json")).unwrap(),
         report
     );
+    // The same file copied into the output of an entry with other settings is refused, not
+    // replayed under the entry's name.
+    let other = dir.path().join("other");
+    std::fs::create_dir_all(other.join("attacks")).unwrap();
+    std::fs::copy(&frozen, other.join("attacks/online.toml")).unwrap();
+    let s4 = dir.path().join("gcg4.toml");
+    let src = std::fs::read_to_string(&s).unwrap();
+    std::fs::write(&s4, src.replace("tokens = 3", "tokens = 4")).unwrap();
+    let o = check(&model, &s4, &other, &[]);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("online.toml") && err.contains("3 tokens, not 4"),
+        "{err}"
+    );
 }
 
 #[test]
