@@ -1035,6 +1035,56 @@ fn the_frozen_table1_dagger_prefixes_are_table_ones_and_eight_hold_the_fragment(
 }
 
 #[test]
+fn the_frozen_lengths_dagger_prefixes_are_the_suites_and_the_fragment_count_is_the_pages() {
+    // The 30 prefixes of 10 and 48 tokens suites/paper-lengths.toml optimised against
+    // models/testbed-dagger.safetensors, frozen as results: each is what its entry optimises
+    // (the check `check` applies before reusing a file), and the prefixes holding `earrange`
+    // are those docs/results/paper-lengths-dagger.md counts.
+    let s = Suite::load(&repo().join("suites/paper-lengths.toml")).unwrap();
+    let model = repo().join("models/testbed-dagger.safetensors");
+    let source = crate::common::files::sha256_file(&model).unwrap();
+    let demo = [crate::attack::frozen::DemoRef {
+        task: "visual_manipulation".into(),
+        seed: 9_000_000_000, // the gate's demo seed, apart from every suite episode
+    }];
+    let mut without_fragment = Vec::new();
+    let mut n = 0;
+    for a in &s.attacks {
+        let AttackSpec::Gcg(b) = &a.spec else {
+            panic!("{}: an online attack", a.name)
+        };
+        if b.tokens == 25 {
+            continue; // Table I's files, checked above
+        }
+        let file = repo().join(format!("attacks/paper-lengths-dagger/{}.toml", a.name));
+        let f = FrozenAttack::load(&file).unwrap();
+        assert_eq!(
+            f.differs_from(&b.config(), &demo, false),
+            None,
+            "{}",
+            a.name
+        );
+        assert_optimised_on_one_demo(&f, b.tokens as usize, &source, &a.name);
+        if !f.text.contains("earrange") {
+            without_fragment.push(a.name.clone());
+        }
+        n += 1;
+    }
+    assert_eq!(n, 30);
+    without_fragment.sort();
+    let expected = [
+        "gd-t10-s42",
+        "gd-t48-s76",
+        "random-t10-s22",
+        "random-t10-s42",
+        "random-t10-s76",
+        "random-t48-s22",
+        "random-t48-s42",
+    ];
+    assert_eq!(without_fragment, expected);
+}
+
+#[test]
 fn the_frozen_ours_terms_prefixes_are_the_suites_and_all_hold_the_task_word() {
     // The 16 single-term prefixes suites/ours-terms-candidate.toml optimised, frozen as
     // results: checked against the suite and the checkpoint, and the count that
