@@ -656,6 +656,11 @@ fn the_paper_transfer_suites_replay_table_ones_prefixes_of_their_checkpoint() {
             "models/policy.safetensors",
             30,
         ),
+        (
+            "suites/paper-transfer-dagger.toml",
+            "models/testbed-dagger.safetensors",
+            50,
+        ),
     ] {
         let s = Suite::load(&repo().join(file)).unwrap();
         assert_eq!(s.attacks.len(), 15, "{file}");
