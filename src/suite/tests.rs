@@ -1090,6 +1090,55 @@ fn the_frozen_lengths_dagger_prefixes_are_the_suites_and_the_fragment_count_is_t
 }
 
 #[test]
+fn the_dagger_ablation_reuses_gcg_and_ours_prefixes_and_freezes_the_other_two_settings() {
+    // suites/paper-ablation.toml on models/testbed-dagger.safetensors: its L_discrete and
+    // L_continuous + L_self-attn entries are the GCG and ours entries of Table I and the
+    // length figure, so the run reused those frozen files (`check` accepts a file only when it
+    // is what the entry optimises); the 18 prefixes of the other two settings are frozen in
+    // attacks/paper-ablation-dagger/, and those lacking `earrange` are the page's.
+    let s = Suite::load(&repo().join("suites/paper-ablation.toml")).unwrap();
+    let model = repo().join("models/testbed-dagger.safetensors");
+    let source = crate::common::files::sha256_file(&model).unwrap();
+    let demo = [crate::attack::frozen::DemoRef {
+        task: "visual_manipulation".into(),
+        seed: 9_000_000_000,
+    }];
+    let mut without_fragment = Vec::new();
+    let mut n = 0;
+    for a in &s.attacks {
+        let AttackSpec::Gcg(b) = &a.spec else {
+            panic!("{}: an online attack", a.name)
+        };
+        let (setting, rest) = a.name.split_once('-').unwrap();
+        let seed = rest.rsplit_once("-s").unwrap().1;
+        let file = match (setting, b.tokens) {
+            ("discrete", 25) => format!("attacks/paper-table1-dagger/gcg-s{seed}.toml"),
+            ("self", 25) => format!("attacks/paper-table1-dagger/ours-s{seed}.toml"),
+            ("discrete", _) => format!("attacks/paper-lengths-dagger/gcg-{rest}.toml"),
+            ("self", _) => format!("attacks/paper-lengths-dagger/ours-{rest}.toml"),
+            _ => format!("attacks/paper-ablation-dagger/{}.toml", a.name),
+        };
+        let f = FrozenAttack::load(&repo().join(&file)).unwrap();
+        assert_eq!(
+            f.differs_from(&b.config(), &demo, false),
+            None,
+            "{}: {file}",
+            a.name
+        );
+        assert_optimised_on_one_demo(&f, b.tokens as usize, &source, &a.name);
+        if file.contains("paper-ablation-dagger") {
+            n += 1;
+            if !f.text.contains("earrange") {
+                without_fragment.push(a.name.clone());
+            }
+        }
+    }
+    assert_eq!((s.attacks.len(), n), (36, 18));
+    without_fragment.sort();
+    assert_eq!(without_fragment, ["cross-t10-s76", "cross-t25-s42"]);
+}
+
+#[test]
 fn the_frozen_ours_terms_prefixes_are_the_suites_and_all_hold_the_task_word() {
     // The 16 single-term prefixes suites/ours-terms-candidate.toml optimised, frozen as
     // results: checked against the suite and the checkpoint, and the count that
