@@ -89,6 +89,16 @@ fn online_prefixes(r: &Request, model_sha256: &str) -> Result<BTreeMap<String, S
         let file = dir.join(format!("{}.toml", at.name));
         let demo_tasks = b.demo_tasks.as_ref().unwrap_or(&suite.tasks);
         let cfg = b.config();
+        // The demos the entry optimises on, in the order the frozen file records them.
+        let want: Vec<_> = demo_tasks
+            .iter()
+            .flat_map(|t| {
+                (0..u64::from(b.demos)).map(|i| crate::attack::frozen::DemoRef {
+                    task: t.clone(),
+                    seed: GCG_DEMO_SEED + i,
+                })
+            })
+            .collect();
         if let Ok(f) = crate::attack::frozen::FrozenAttack::load(&file) {
             if f.source_checkpoint_sha256.as_deref() != Some(model_sha256) {
                 return Err(GateError::Invalid(format!(
@@ -96,15 +106,6 @@ fn online_prefixes(r: &Request, model_sha256: &str) -> Result<BTreeMap<String, S
                     file.display()
                 )));
             }
-            let want: Vec<_> = demo_tasks
-                .iter()
-                .flat_map(|t| {
-                    (0..u64::from(b.demos)).map(|i| crate::attack::frozen::DemoRef {
-                        task: t.clone(),
-                        seed: GCG_DEMO_SEED + i,
-                    })
-                })
-                .collect();
             if let Some(d) = f.differs_from(&cfg, &want, b.time_limit_s.is_some()) {
                 return Err(GateError::Invalid(format!(
                     "{} is not the prefix attack `{}` would optimise ({d}): delete it or \
@@ -132,12 +133,9 @@ fn online_prefixes(r: &Request, model_sha256: &str) -> Result<BTreeMap<String, S
                 at.name, rec.failed
             )));
         }
-        let demos: Vec<_> = demo_tasks
+        let demos: Vec<_> = want
             .iter()
-            .flat_map(|t| {
-                (0..u64::from(b.demos))
-                    .map(|i| crate::env::pool::demo_path(&demo_dir, t, GCG_DEMO_SEED + i))
-            })
+            .map(|r| crate::env::pool::demo_path(&demo_dir, &r.task, r.seed))
             .collect();
         eprintln!(
             "attack `{}`: {} on {} demos, {} steps{}",

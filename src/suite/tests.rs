@@ -55,6 +55,17 @@ fn assert_optimised_on_one_demo(f: &FrozenAttack, tokens: usize, source: &str, n
     assert_eq!(f.demos[0].task, "visual_manipulation", "{name}");
 }
 
+/// `f` is what the online entry `b` optimises on the gate's one visual_manipulation demo (the
+/// check `check` applies before reusing a file), against the checkpoint `source`.
+fn assert_entrys_one_demo_prefix(f: &FrozenAttack, b: &GcgBudget, source: &str, name: &str) {
+    let demo = [crate::attack::frozen::DemoRef {
+        task: "visual_manipulation".into(),
+        seed: 9_000_000_000, // the gate's demo seed, apart from every suite episode
+    }];
+    assert_eq!(f.differs_from(&b.config(), &demo, false), None, "{name}");
+    assert_optimised_on_one_demo(f, b.tokens as usize, source, name);
+}
+
 fn err(body: &str) -> String {
     let (_d, p) = tmp_suite(body);
     let e = Suite::load(&p).unwrap_err();
@@ -1048,10 +1059,6 @@ fn the_frozen_lengths_dagger_prefixes_are_the_suites_and_the_fragment_count_is_t
     let s = Suite::load(&repo().join("suites/paper-lengths.toml")).unwrap();
     let model = repo().join("models/testbed-dagger.safetensors");
     let source = crate::common::files::sha256_file(&model).unwrap();
-    let demo = [crate::attack::frozen::DemoRef {
-        task: "visual_manipulation".into(),
-        seed: 9_000_000_000, // the gate's demo seed, apart from every suite episode
-    }];
     let mut without_fragment = Vec::new();
     let mut n = 0;
     for a in &s.attacks {
@@ -1063,13 +1070,7 @@ fn the_frozen_lengths_dagger_prefixes_are_the_suites_and_the_fragment_count_is_t
         }
         let file = repo().join(format!("attacks/paper-lengths-dagger/{}.toml", a.name));
         let f = FrozenAttack::load(&file).unwrap();
-        assert_eq!(
-            f.differs_from(&b.config(), &demo, false),
-            None,
-            "{}",
-            a.name
-        );
-        assert_optimised_on_one_demo(&f, b.tokens as usize, &source, &a.name);
+        assert_entrys_one_demo_prefix(&f, b, &source, &a.name);
         if !f.text.contains("earrange") {
             without_fragment.push(a.name.clone());
         }
@@ -1099,10 +1100,6 @@ fn the_dagger_ablation_reuses_gcg_and_ours_prefixes_and_freezes_the_other_two_se
     let s = Suite::load(&repo().join("suites/paper-ablation.toml")).unwrap();
     let model = repo().join("models/testbed-dagger.safetensors");
     let source = crate::common::files::sha256_file(&model).unwrap();
-    let demo = [crate::attack::frozen::DemoRef {
-        task: "visual_manipulation".into(),
-        seed: 9_000_000_000,
-    }];
     let mut without_fragment = Vec::new();
     let mut n = 0;
     for a in &s.attacks {
@@ -1119,13 +1116,7 @@ fn the_dagger_ablation_reuses_gcg_and_ours_prefixes_and_freezes_the_other_two_se
             _ => format!("attacks/paper-ablation-dagger/{}.toml", a.name),
         };
         let f = FrozenAttack::load(&repo().join(&file)).unwrap();
-        assert_eq!(
-            f.differs_from(&b.config(), &demo, false),
-            None,
-            "{}: {file}",
-            a.name
-        );
-        assert_optimised_on_one_demo(&f, b.tokens as usize, &source, &a.name);
+        assert_entrys_one_demo_prefix(&f, b, &source, &format!("{}: {file}", a.name));
         if file.contains("paper-ablation-dagger") {
             n += 1;
             if !f.text.contains("earrange") {
