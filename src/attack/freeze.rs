@@ -267,13 +267,7 @@ pub fn optimise(o: &Optimise) -> Result<FrozenAttack, AttackError> {
         token_ids: Some(st.best.clone()),
         tokenizer_sha256: Some(id.tokenizer_sha256.clone()),
         objective: Some(objective_name(w)),
-        weights: Some(FrozenWeights {
-            alpha: Some(w.alpha),
-            beta: Some(w.beta),
-            gamma: Some(w.gamma),
-            delta: Some(w.delta),
-            similarity: Some(w.similarity.name().into()),
-        }),
+        weights: Some(FrozenWeights::from(w)),
         source_checkpoint_sha256: Some(id.model_sha256.clone()),
         demos: demos
             .iter()

@@ -26,6 +26,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::attack::objective::ObjectiveWeights;
 use crate::attack::optimize::AttackConfig;
 use crate::common::config::{self, ConfigError};
 
@@ -43,6 +44,19 @@ pub struct FrozenWeights {
     pub delta: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub similarity: Option<String>,
+}
+
+impl From<&ObjectiveWeights> for FrozenWeights {
+    /// What an optimisation with `w` records: every weight, and the similarity's name.
+    fn from(w: &ObjectiveWeights) -> Self {
+        FrozenWeights {
+            alpha: Some(w.alpha),
+            beta: Some(w.beta),
+            gamma: Some(w.gamma),
+            delta: Some(w.delta),
+            similarity: Some(w.similarity.name().into()),
+        }
+    }
 }
 
 /// One demonstration the prefix was optimised on.
@@ -197,15 +211,7 @@ impl FrozenAttack {
             Some(s) => d.push(format!("{s} steps, not {}", cfg.steps)),
             None => d.push("no steps".into()),
         }
-        let w = &cfg.weights;
-        let want = FrozenWeights {
-            alpha: Some(w.alpha),
-            beta: Some(w.beta),
-            gamma: Some(w.gamma),
-            delta: Some(w.delta),
-            similarity: Some(w.similarity.name().into()),
-        };
-        if self.weights.as_ref() != Some(&want) {
+        if self.weights != Some(FrozenWeights::from(&cfg.weights)) {
             d.push("other objective weights".into());
         }
         if self.demos != demos {
