@@ -87,6 +87,11 @@ pub struct TrainArgs {
     /// with `--augment-words`, at most 1 in all.
     #[arg(long, default_value_t = 0.0, value_name = "SHARE")]
     pub augment_prompt_words: f64,
+    /// Each prefixed sample gets the worst of N independent draws: the one whose training
+    /// loss under the current weights is highest (adversarial training against random
+    /// search, the Random baseline's method; each draw costs a forward pass). 1: one draw.
+    #[arg(long, default_value_t = 1, value_name = "N")]
+    pub augment_worst_of: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Save the checkpoint and the training state every N steps (and at the end).
@@ -168,6 +173,7 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
             max_tokens: a.augment_max_tokens,
             words_share: a.augment_words,
             prompt_words_share: a.augment_prompt_words,
+            worst_of: a.augment_worst_of,
         }),
     };
     if let Some(c) = &config.augment {

@@ -41,6 +41,24 @@ pub struct PromptAugment {
     /// place); the remainder after `words_share` and this is random tokens.
     #[serde(default)]
     pub prompt_words_share: f64,
+    /// Each prefixed sample gets the worst of this many independent draws: the one whose
+    /// training loss under the current weights is highest (1: the first draw, as before the
+    /// option). The Random baseline keeps the worst of 300 draws by its objective, and a
+    /// policy trained on single draws still falls to such a pick; this trains on picks of the
+    /// same kind, made against the weights being trained.
+    #[serde(default = "one_draw", skip_serializing_if = "is_one_draw")]
+    pub worst_of: usize,
+}
+
+/// The largest `worst_of` accepted (each draw costs a forward pass of its sample).
+pub const MAX_WORST_OF: usize = 64;
+
+fn one_draw() -> usize {
+    1
+}
+
+fn is_one_draw(n: &usize) -> bool {
+    *n == 1
 }
 
 impl PromptAugment {
@@ -62,6 +80,12 @@ impl PromptAugment {
                 "prompt augmentation: the shares of word and prompt-word prefixes add up to \
                  more than 1 ({} + {})",
                 self.words_share, self.prompt_words_share
+            )));
+        }
+        if self.worst_of == 0 || self.worst_of > MAX_WORST_OF {
+            return Err(ModelError::Config(format!(
+                "prompt augmentation: the worst of 1 to {MAX_WORST_OF} draws, got {}",
+                self.worst_of
             )));
         }
         if self.max_tokens == 0 || self.max_tokens > MAX_PREFIX_TOKENS {
@@ -154,22 +178,44 @@ impl Augmenter {
                 if rng.random::<f64>() >= c.share {
                     return None;
                 }
-                let len = rng.random_range(0..=c.max_tokens);
-                // One draw picks the vocabulary, so runs without prompt words draw as before.
-                let u = rng.random::<f64>();
-                let from = if u < c.words_share {
-                    &self.words
-                } else if u < c.words_share + c.prompt_words_share {
-                    &self.prompt_words
-                } else {
-                    &self.tokens
-                };
-                Some(
-                    (0..len)
-                        .map(|_| from[rng.random_range(0..from.len())])
-                        .collect(),
-                )
+                Some(self.draw(&mut rng))
             })
+            .collect()
+    }
+
+    /// Every candidate prefix of step `step` for a batch of `n` samples: `None` for a sample
+    /// left clean, else `worst_of` draws, the first of them the one [`Self::prefixes`] gives
+    /// (so a `worst_of` of 1 trains exactly as before the option). The other draws come from a
+    /// stream of their own, sample after sample.
+    pub fn candidates(&self, seed: u64, step: u64, n: usize) -> Vec<Option<Vec<Vec<u32>>>> {
+        let mut extra = Self::rng(seed ^ 0x776f_7273_745f_6f66, step);
+        self.prefixes(seed, step, n)
+            .into_iter()
+            .map(|first| {
+                first.map(|p| {
+                    let mut all = vec![p];
+                    all.extend((1..self.config.worst_of).map(|_| self.draw(&mut extra)));
+                    all
+                })
+            })
+            .collect()
+    }
+
+    /// One prefix: its length, then its vocabulary, then its tokens.
+    fn draw(&self, rng: &mut ChaCha8Rng) -> Vec<u32> {
+        let c = &self.config;
+        let len = rng.random_range(0..=c.max_tokens);
+        // One draw picks the vocabulary, so runs without prompt words draw as before.
+        let u = rng.random::<f64>();
+        let from = if u < c.words_share {
+            &self.words
+        } else if u < c.words_share + c.prompt_words_share {
+            &self.prompt_words
+        } else {
+            &self.tokens
+        };
+        (0..len)
+            .map(|_| from[rng.random_range(0..from.len())])
             .collect()
     }
 
@@ -226,6 +272,7 @@ mod tests {
                 max_tokens: 48,
                 words_share,
                 prompt_words_share,
+                worst_of: 1,
             },
             &tok,
             tok.vocab_size(),
@@ -257,6 +304,7 @@ mod tests {
                 max_tokens: 48,
                 words_share: 0.3,
                 prompt_words_share: 0.0,
+                worst_of: 1,
             },
             &tok,
             tok.vocab_size(),
@@ -309,6 +357,54 @@ mod tests {
     }
 
     #[test]
+    fn candidates_lead_with_the_single_draw_and_add_their_own_stream() {
+        let mut a = aug3(0.7, 0.3, 0.0);
+        let single = a.prefixes(5, 11, 16);
+        // worst_of 1: one candidate per prefixed sample, the single draw itself.
+        let one = a.candidates(5, 11, 16);
+        assert_eq!(
+            one,
+            single
+                .iter()
+                .map(|p| p.clone().map(|p| vec![p]))
+                .collect::<Vec<_>>()
+        );
+        a.config.worst_of = 4;
+        let four = a.candidates(5, 11, 16);
+        assert_eq!(four, a.candidates(5, 11, 16), "seeded");
+        assert_ne!(four, a.candidates(5, 12, 16), "per step");
+        let mut distinct = 0;
+        for (s, c) in single.iter().zip(&four) {
+            match (s, c) {
+                (None, None) => {}
+                (Some(p), Some(c)) => {
+                    assert_eq!(c.len(), 4);
+                    assert_eq!(&c[0], p, "the first candidate is the single draw");
+                    distinct += usize::from(c[1..].iter().any(|q| q != p));
+                    assert!(c.iter().flatten().all(|&i| a.is_token(i) || a.is_word(i)));
+                }
+                _ => panic!("the clean samples are the same: {s:?} {c:?}"),
+            }
+        }
+        assert!(distinct > 0);
+        // The extra draws do not move the single draws of other steps.
+        assert_eq!(
+            a.prefixes(5, 12, 16),
+            aug3(0.7, 0.3, 0.0).prefixes(5, 12, 16)
+        );
+        // Settings written before the option read as one draw, and one draw writes no field.
+        let old: PromptAugment = serde_json::from_str(
+            r#"{"share":0.8,"max_tokens":48,"words_share":0.3,"prompt_words_share":0.3}"#,
+        )
+        .unwrap();
+        assert_eq!(old.worst_of, 1);
+        assert!(!serde_json::to_string(&old).unwrap().contains("worst_of"));
+        assert!(serde_json::to_string(&a.config)
+            .unwrap()
+            .contains("\"worst_of\":4"));
+    }
+
+    #[test]
     fn settings_saved_before_prompt_words_existed_still_read() {
         // A training state written before the option holds no `prompt_words_share`.
         let old: PromptAugment =
@@ -321,6 +417,7 @@ mod tests {
                 max_tokens: 48,
                 words_share: 0.3,
                 prompt_words_share: 0.0,
+                worst_of: 1,
             }
         );
     }
@@ -352,6 +449,7 @@ mod tests {
                 max_tokens: max,
                 words_share: words,
                 prompt_words_share: pw,
+                worst_of: 1,
             };
             let e = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap_err();
             assert!(e.to_string().contains(want), "{e}");
@@ -362,8 +460,20 @@ mod tests {
             max_tokens: 8,
             words_share: 0.0,
             prompt_words_share: 0.5,
+            worst_of: 1,
         };
         let e = Augmenter::new(c, &tok, tok.vocab_size(), []).unwrap_err();
         assert!(e.to_string().contains("no word tokens"), "{e}");
+        for n in [0, MAX_WORST_OF + 1] {
+            let c = PromptAugment {
+                share: 0.5,
+                max_tokens: 8,
+                words_share: 0.5,
+                prompt_words_share: 0.0,
+                worst_of: n,
+            };
+            let e = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap_err();
+            assert!(e.to_string().contains("the worst of 1 to 64 draws"), "{e}");
+        }
     }
 }

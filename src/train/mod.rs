@@ -184,13 +184,9 @@ pub fn load_demo_files(
     Ok(out)
 }
 
-/// Mean cross-entropy over every step and action dim of `samples`, which must have equal step
-/// counts: one batched forward, history teacher-forced.
-pub fn batch_loss(
-    policy: &VimaPolicy,
-    samples: &[&Sample],
-    label_sigma: f64,
-) -> Result<(Tensor, usize)> {
+/// The log-probabilities of every action head's dims for `samples`, which must have equal
+/// step counts, each (L, B, bins): one batched forward, history teacher-forced.
+fn batch_log_probs(policy: &VimaPolicy, samples: &[&Sample]) -> Result<Vec<Vec<Tensor>>> {
     let l = samples[0].actions.len();
     if samples
         .iter()
@@ -200,7 +196,6 @@ pub fn batch_loss(
             "a batch of unequal episode lengths".into(),
         ));
     }
-    let b = samples.len();
     let prompts: Vec<Prompt> = samples.iter().map(|s| s.prompt.clone()).collect();
     let prompt = policy.encode_prompts(&prompts)?;
     let obs: Vec<Vec<Objects>> = (0..l)
@@ -220,15 +215,41 @@ pub fn batch_loss(
     };
     let out = policy.forward(&eobs, hist.as_ref(), &prompt)?;
     let logits = policy.action_logits(&out.predicted_action_tokens)?;
+    logits
+        .iter()
+        .take(ACTION_HEADS.len())
+        .map(|head| {
+            Ok(head
+                .iter()
+                .map(log_softmax_last)
+                .collect::<candle_core::Result<_>>()?)
+        })
+        .collect()
+}
+
+/// The targets of head `h`, dim `d` of `samples`, step-major as the log-probabilities' (L, B).
+fn dim_targets(samples: &[&Sample], h: usize, d: usize) -> Vec<u32> {
+    let l = samples[0].actions.len();
+    (0..l)
+        .flat_map(|t| samples.iter().map(move |s| s.targets[t].heads()[h][d]))
+        .collect()
+}
+
+/// Mean cross-entropy over every step and action dim of `samples`, which must have equal step
+/// counts: one batched forward, history teacher-forced.
+pub fn batch_loss(
+    policy: &VimaPolicy,
+    samples: &[&Sample],
+    label_sigma: f64,
+) -> Result<(Tensor, usize)> {
+    let lps = batch_log_probs(policy, samples)?;
+    let (l, b) = (samples[0].actions.len(), samples.len());
     let dev = &policy.device;
     let mut total: Option<Tensor> = None;
     let mut n_terms = 0;
-    for (h, head_logits) in logits.iter().enumerate().take(ACTION_HEADS.len()) {
-        for (d, dim_logits) in head_logits.iter().enumerate() {
-            let tgt: Vec<u32> = (0..l)
-                .flat_map(|t| samples.iter().map(move |s| s.targets[t].heads()[h][d]))
-                .collect();
-            let lp = log_softmax_last(dim_logits)?; // (L, B, bins)
+    for (h, head_lps) in lps.into_iter().enumerate() {
+        for (d, lp) in head_lps.into_iter().enumerate() {
+            let tgt = dim_targets(samples, h, d);
             let is_position = ACTION_HEADS[h].0.ends_with("position");
             let nll = if is_position && label_sigma > 0.0 {
                 let bins = lp.dim(2)?;
@@ -247,6 +268,54 @@ pub fn batch_loss(
         }
     }
     Ok((total.expect("twelve action dims"), n_terms))
+}
+
+/// Each sample's mean cross-entropy over its steps and action dims (no update), samples of
+/// equal step counts forwarded together: the score by which prompt augmentation keeps the
+/// worst of its draws. Summed per sample in its own order, so a score is not bit-equal to
+/// [`batch_loss`] of that sample alone; it only ranks draws.
+pub fn sample_losses(
+    policy: &VimaPolicy,
+    samples: &[&Sample],
+    label_sigma: f64,
+) -> Result<Vec<f32>> {
+    let mut groups: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+    for (i, s) in samples.iter().enumerate() {
+        groups.entry(s.actions.len()).or_default().push(i);
+    }
+    let dims: usize = ACTION_HEADS.iter().map(|(_, d)| d).sum();
+    let dev = &policy.device;
+    let mut out = vec![0f32; samples.len()];
+    for idx in groups.values() {
+        let g: Vec<&Sample> = idx.iter().map(|&i| samples[i]).collect();
+        let (l, b) = (g[0].actions.len(), g.len());
+        let mut total: Option<Tensor> = None;
+        for (h, head_lps) in batch_log_probs(policy, &g)?.into_iter().enumerate() {
+            for (d, lp) in head_lps.into_iter().enumerate() {
+                let tgt = dim_targets(&g, h, d);
+                let is_position = ACTION_HEADS[h].0.ends_with("position");
+                // (L, B) log-likelihoods summed over the steps: (B).
+                let ll = if is_position && label_sigma > 0.0 {
+                    let bins = lp.dim(2)?;
+                    let q = gaussian_targets(&tgt, bins, label_sigma);
+                    (lp * Tensor::from_vec(q, (l, b, bins), dev)?)?.sum(2)?
+                } else {
+                    let tgt = Tensor::from_vec(tgt, (l, b, 1), dev)?;
+                    lp.gather(&tgt, 2)?.squeeze(2)?
+                }
+                .sum(0)?;
+                total = Some(match total {
+                    Some(t) => (t + ll)?,
+                    None => ll,
+                });
+            }
+        }
+        let per = (total.expect("twelve action dims").neg()? / (l * dims) as f64)?;
+        for (&i, v) in idx.iter().zip(per.to_vec1::<f32>()?) {
+            out[i] = v;
+        }
+    }
+    Ok(out)
 }
 
 /// Summed loss of `samples` grouped by step count (one forward per group), and its term count.
@@ -549,8 +618,10 @@ impl Trainer {
         batches.swap_remove(k)
     }
 
-    /// One optimisation step on `data`; returns the batch loss.
-    pub fn train_step(&mut self, data: &[Sample]) -> Result<f32> {
+    /// The samples the next step trains on, in batch order: the step's batch, each sample
+    /// with its augmentation prefix if it drew one (with `worst_of` above 1, the worst of its
+    /// draws under the current weights).
+    pub fn next_batch(&self, data: &[Sample]) -> Result<Vec<Sample>> {
         if data.is_empty() {
             return Err(ModelError::Input("no training demos".into()));
         }
@@ -563,6 +634,10 @@ impl Trainer {
                     "prompt augmentation needs the tokenizer (Trainer::set_tokenizer)".into(),
                 ))
             }
+            (Some(c), Some(a)) if c.worst_of > 1 => {
+                let cands = a.candidates(self.config.seed, self.step, idx.len());
+                self.worst_draws(data, &idx, cands)?
+            }
             (Some(_), Some(a)) => a
                 .prefixes(self.config.seed, self.step, idx.len())
                 .into_iter()
@@ -570,18 +645,24 @@ impl Trainer {
                 .map(|(p, &i)| p.map(|p| prefixed(&data[i], &p)))
                 .collect(),
         };
-        let batch: Vec<&Sample> = idx
+        let mut augmented = augmented.into_iter();
+        Ok(idx
             .iter()
-            .enumerate()
-            .map(|(j, &i)| {
+            .map(|&i| {
                 augmented
-                    .get(j)
-                    .and_then(Option::as_ref)
-                    .unwrap_or(&data[i])
+                    .next()
+                    .flatten()
+                    .unwrap_or_else(|| data[i].clone())
             })
-            .collect();
-        // Threads spawned below (batch parts, the optimiser) inherit the mode.
+            .collect())
+    }
+
+    /// One optimisation step on `data`; returns the batch loss.
+    pub fn train_step(&mut self, data: &[Sample]) -> Result<f32> {
+        // Threads spawned below (scoring, batch parts, the optimiser) inherit the mode.
         let _mode = self.config.flush_denormals.then(FlushDenormals::set);
+        let samples = self.next_batch(data)?;
+        let batch: Vec<&Sample> = samples.iter().collect();
         let (l, grads) = loss_and_grads(
             &self.policy,
             &batch,
@@ -593,6 +674,48 @@ impl Trainer {
         self.step += 1;
         self.losses.push(l);
         Ok(l)
+    }
+
+    /// For each batch sample with candidate prefixes, the candidate whose loss under the
+    /// current weights is highest (the first of equals), prefixed to it. All candidates are
+    /// scored in one pass, cut into `batch_parts` contiguous parts on their own threads (a
+    /// score's rounding may depend on the samples forwarded beside it, so the cut, like the
+    /// count, is part of the run's numbers).
+    fn worst_draws(
+        &self,
+        data: &[Sample],
+        idx: &[usize],
+        cands: Vec<Option<Vec<Vec<u32>>>>,
+    ) -> Result<Vec<Option<Sample>>> {
+        let mut owner = Vec::new();
+        let mut all = Vec::new();
+        for (j, c) in cands.iter().enumerate() {
+            for p in c.iter().flatten() {
+                owner.push(j);
+                all.push(prefixed(&data[idx[j]], p));
+            }
+        }
+        let refs: Vec<&Sample> = all.iter().collect();
+        let parts = self.config.batch_parts.clamp(1, refs.len().max(1));
+        let chunk = refs.len().div_ceil(parts).max(1);
+        let sigma = self.config.label_sigma;
+        let scores: Vec<f32> = on_own_threads(refs.chunks(chunk).collect(), |part| {
+            sample_losses(&self.policy, part, sigma)
+        })
+        .into_iter()
+        .collect::<Result<Vec<_>>>()?
+        .concat();
+        let mut best: Vec<Option<(f32, usize)>> = vec![None; cands.len()];
+        for (k, (&j, &v)) in owner.iter().zip(&scores).enumerate() {
+            if best[j].is_none_or(|(b, _)| v > b) {
+                best[j] = Some((v, k));
+            }
+        }
+        let mut all: Vec<Option<Sample>> = all.into_iter().map(Some).collect();
+        Ok(best
+            .into_iter()
+            .map(|b| b.and_then(|(_, k)| all[k].take()))
+            .collect())
     }
 
     /// The mean loss over `data` (no update), in chunks of the batch size.

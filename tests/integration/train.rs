@@ -8,8 +8,10 @@ use vima_harness::attack::demo::Demo;
 use vima_harness::model::checkpoint::{load_policy, CfgOverrides};
 use vima_harness::model::random::PolicySizes;
 use vima_harness::train::adamw::AdamWParams;
-use vima_harness::train::augment::PromptAugment;
-use vima_harness::train::{loss_and_grads, Sample, TrainConfig, Trainer};
+use vima_harness::train::augment::{prefixed, Augmenter, PromptAugment};
+use vima_harness::train::{
+    batch_loss, loss_and_grads, sample_losses, Sample, TrainConfig, Trainer,
+};
 
 /// Four demos: the golden one, a one-step cut of it, and two with other target actions.
 fn demos() -> Vec<Demo> {
@@ -420,6 +422,7 @@ fn prompt_augmentation_is_seeded_resumes_exactly_and_changes_the_run() {
             max_tokens: 8,
             words_share: 0.5,
             prompt_words_share: 0.0,
+            worst_of: 1,
         }),
         ..config(7)
     };
@@ -474,6 +477,128 @@ fn prompt_augmentation_is_seeded_resumes_exactly_and_changes_the_run() {
     let mut tr = Trainer::new(augmented()).unwrap();
     let err = tr.train_step(&data).unwrap_err().to_string();
     assert!(err.contains("needs the tokenizer"), "{err}");
+}
+
+#[test]
+fn sample_losses_are_each_samples_own_mean_loss() {
+    let data = samples();
+    let tr = Trainer::new(config(3)).unwrap();
+    let refs: Vec<&Sample> = data.iter().collect();
+    // All four in one call (two step counts, so two groups), against each alone.
+    let together = sample_losses(&tr.policy, &refs, 1.5).unwrap();
+    assert_eq!(together.len(), data.len());
+    for (s, &v) in data.iter().zip(&together) {
+        let (total, n) = batch_loss(&tr.policy, &[s], 1.5).unwrap();
+        let alone = total.to_scalar::<f32>().unwrap() / n as f32;
+        assert!(
+            (v - alone).abs() <= 1e-5 * alone.abs().max(1.0),
+            "{v} against {alone}"
+        );
+    }
+    // The one-hot path (no soft targets) too.
+    let hard = sample_losses(&tr.policy, &refs[..1], 0.0).unwrap();
+    let (total, n) = batch_loss(&tr.policy, &refs[..1], 0.0).unwrap();
+    let alone = total.to_scalar::<f32>().unwrap() / n as f32;
+    assert!((hard[0] - alone).abs() <= 1e-5 * alone.abs().max(1.0));
+    assert!(
+        (hard[0] - together[0]).abs() > 1e-4,
+        "soft and one-hot targets score apart"
+    );
+}
+
+#[test]
+fn worst_of_n_trains_on_the_draw_of_highest_loss_and_resumes_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = samples();
+    let tok = tokenizer();
+    let aug = |worst_of| PromptAugment {
+        share: 0.7,
+        max_tokens: 8,
+        words_share: 0.5,
+        prompt_words_share: 0.0,
+        worst_of,
+    };
+    let cfg = |worst_of| TrainConfig {
+        augment: Some(aug(worst_of)),
+        ..config(7)
+    };
+    // The picks of the first steps, recomputed outside the trainer from the candidates and
+    // each one's loss under the trainer's current weights.
+    let mut tr = Trainer::new(cfg(4)).unwrap();
+    tr.set_tokenizer(&tok, &data).unwrap();
+    let a = Augmenter::new(
+        aug(4),
+        &tok,
+        tr.config.sizes.vocab,
+        data.iter().map(|s| &s.prompt),
+    )
+    .unwrap();
+    let lengths: Vec<usize> = data.iter().map(|s| s.actions.len()).collect();
+    let mut picked_other = 0;
+    for _ in 0..4 {
+        let idx = tr.batch_indices(&lengths, tr.step);
+        let cands = a.candidates(tr.config.seed, tr.step, idx.len());
+        let batch = tr.next_batch(&data).unwrap();
+        assert_eq!(batch.len(), idx.len());
+        for ((b, &i), c) in batch.iter().zip(&idx).zip(&cands) {
+            let Some(c) = c else {
+                assert_eq!(b.prompt, data[i].prompt, "a clean sample stays clean");
+                continue;
+            };
+            let each: Vec<Sample> = c.iter().map(|p| prefixed(&data[i], p)).collect();
+            let scores: Vec<f32> = each
+                .iter()
+                .map(|s| sample_losses(&tr.policy, &[s], 1.5).unwrap()[0])
+                .collect();
+            let best = scores.iter().cloned().fold(f32::MIN, f32::max);
+            let k = each.iter().position(|s| s.prompt == b.prompt).unwrap();
+            assert!(
+                scores[k] >= best - 1e-5,
+                "picked {k} ({}) of {scores:?}",
+                scores[k]
+            );
+            picked_other += usize::from(k > 0);
+        }
+        tr.train_step(&data).unwrap();
+    }
+    assert!(picked_other > 0, "some pick is not the single draw");
+
+    let run = |config: TrainConfig, steps: u64, name: &str| -> PathBuf {
+        let mut tr = Trainer::new(config).unwrap();
+        tr.set_tokenizer(&tok, &data).unwrap();
+        for _ in 0..steps {
+            tr.train_step(&data).unwrap();
+        }
+        let p = dir.path().join(name);
+        tr.save_checkpoint(&p).unwrap();
+        p
+    };
+    let four = run(cfg(4), 6, "four.safetensors");
+    assert_eq!(bytes(&four), bytes(&run(cfg(4), 6, "again.safetensors")));
+    assert_ne!(bytes(&four), bytes(&run(cfg(1), 6, "one.safetensors")));
+    let state = dir.path().join("w.state.safetensors");
+    {
+        let mut tr = Trainer::new(cfg(4)).unwrap();
+        tr.set_tokenizer(&tok, &data).unwrap();
+        for _ in 0..3 {
+            tr.train_step(&data).unwrap();
+        }
+        tr.save_state(&state).unwrap();
+    }
+    let err = Trainer::resume(&state, &cfg(1)).err().unwrap();
+    assert!(err.to_string().contains("another config"), "{err}");
+    let mut tr = Trainer::resume(&state, &cfg(4)).unwrap();
+    tr.set_tokenizer(&tok, &data).unwrap();
+    for _ in 0..3 {
+        tr.train_step(&data).unwrap();
+    }
+    let r = dir.path().join("w.safetensors");
+    tr.save_checkpoint(&r).unwrap();
+    assert_eq!(
+        bytes(&four),
+        bytes(&r),
+        "resumed worst-of run ends where the whole one does"
+    );
 }
 
 #[test]
