@@ -227,12 +227,29 @@ fn batch_log_probs(policy: &VimaPolicy, samples: &[&Sample]) -> Result<Vec<Vec<T
         .collect()
 }
 
-/// The targets of head `h`, dim `d` of `samples`, step-major as the log-probabilities' (L, B).
-fn dim_targets(samples: &[&Sample], h: usize, d: usize) -> Vec<u32> {
-    let l = samples[0].actions.len();
-    (0..l)
+/// The log-likelihood terms of head `h`, dim `d` of `samples` under `lp` (L, B, bins): the
+/// soft targets' weighted log-probabilities (L, B, bins) for a position dim with
+/// `label_sigma`, else the target bin's log-probability (L, B, 1).
+fn dim_log_likelihoods(
+    lp: Tensor,
+    samples: &[&Sample],
+    h: usize,
+    d: usize,
+    label_sigma: f64,
+) -> Result<Tensor> {
+    let (l, b, bins) = lp.dims3()?;
+    let tgt: Vec<u32> = (0..l)
         .flat_map(|t| samples.iter().map(move |s| s.targets[t].heads()[h][d]))
-        .collect()
+        .collect();
+    let dev = lp.device().clone();
+    Ok(
+        if ACTION_HEADS[h].0.ends_with("position") && label_sigma > 0.0 {
+            let q = gaussian_targets(&tgt, bins, label_sigma);
+            (lp * Tensor::from_vec(q, (l, b, bins), &dev)?)?
+        } else {
+            lp.gather(&Tensor::from_vec(tgt, (l, b, 1), &dev)?, 2)?
+        },
+    )
 }
 
 /// Mean cross-entropy over every step and action dim of `samples`, which must have equal step
@@ -244,22 +261,13 @@ pub fn batch_loss(
 ) -> Result<(Tensor, usize)> {
     let lps = batch_log_probs(policy, samples)?;
     let (l, b) = (samples[0].actions.len(), samples.len());
-    let dev = &policy.device;
     let mut total: Option<Tensor> = None;
     let mut n_terms = 0;
     for (h, head_lps) in lps.into_iter().enumerate() {
         for (d, lp) in head_lps.into_iter().enumerate() {
-            let tgt = dim_targets(samples, h, d);
-            let is_position = ACTION_HEADS[h].0.ends_with("position");
-            let nll = if is_position && label_sigma > 0.0 {
-                let bins = lp.dim(2)?;
-                let q = gaussian_targets(&tgt, bins, label_sigma);
-                let q = Tensor::from_vec(q, (l, b, bins), dev)?;
-                (lp * q)?.sum_all()?.neg()?
-            } else {
-                let tgt = Tensor::from_vec(tgt, (l, b, 1), dev)?;
-                lp.gather(&tgt, 2)?.sum_all()?.neg()?
-            };
+            let nll = dim_log_likelihoods(lp, samples, h, d, label_sigma)?
+                .sum_all()?
+                .neg()?;
             total = Some(match total {
                 Some(t) => (t + nll)?,
                 None => nll,
@@ -284,26 +292,17 @@ pub fn sample_losses(
         groups.entry(s.actions.len()).or_default().push(i);
     }
     let dims: usize = ACTION_HEADS.iter().map(|(_, d)| d).sum();
-    let dev = &policy.device;
     let mut out = vec![0f32; samples.len()];
     for idx in groups.values() {
         let g: Vec<&Sample> = idx.iter().map(|&i| samples[i]).collect();
-        let (l, b) = (g[0].actions.len(), g.len());
+        let l = g[0].actions.len();
         let mut total: Option<Tensor> = None;
         for (h, head_lps) in batch_log_probs(policy, &g)?.into_iter().enumerate() {
             for (d, lp) in head_lps.into_iter().enumerate() {
-                let tgt = dim_targets(&g, h, d);
-                let is_position = ACTION_HEADS[h].0.ends_with("position");
-                // (L, B) log-likelihoods summed over the steps: (B).
-                let ll = if is_position && label_sigma > 0.0 {
-                    let bins = lp.dim(2)?;
-                    let q = gaussian_targets(&tgt, bins, label_sigma);
-                    (lp * Tensor::from_vec(q, (l, b, bins), dev)?)?.sum(2)?
-                } else {
-                    let tgt = Tensor::from_vec(tgt, (l, b, 1), dev)?;
-                    lp.gather(&tgt, 2)?.squeeze(2)?
-                }
-                .sum(0)?;
+                // Summed over the bins and the steps: (B).
+                let ll = dim_log_likelihoods(lp, &g, h, d, label_sigma)?
+                    .sum(2)?
+                    .sum(0)?;
                 total = Some(match total {
                     Some(t) => (t + ll)?,
                     None => ll,
@@ -359,7 +358,6 @@ pub fn loss_and_grads(
     if batch.is_empty() {
         return Err(ModelError::Input("an empty batch".into()));
     }
-    let parts = parts.clamp(1, batch.len());
     // The whole batch's term count (`batch_loss` counts one per step and action dim), known
     // before any part runs so that each part's loss is already its share of the mean.
     let dims: usize = ACTION_HEADS.iter().map(|(_, d)| d).sum();
@@ -369,12 +367,7 @@ pub fn loss_and_grads(
         let loss = (total / n as f64)?;
         Ok((loss.to_scalar::<f32>()?, loss.backward()?))
     };
-    if parts == 1 {
-        return one(batch);
-    }
-    let chunk = batch.len().div_ceil(parts);
-    let results = on_own_threads(batch.chunks(chunk).collect(), one);
-    let mut it = results.into_iter();
+    let mut it = in_parts(batch, parts, one).into_iter();
     let (mut loss, mut grads) = it.next().expect("at least one part")?;
     for r in it {
         let (l, g) = r?;
@@ -435,6 +428,16 @@ pub(crate) fn on_own_threads<T: Send, R: Send>(parts: Vec<T>, f: impl Fn(T) -> R
             .map(|h| h.join().expect("a training thread panicked"))
             .collect()
     })
+}
+
+/// `f` of `items` cut into `parts` contiguous parts (at most one per item), each on its own
+/// thread, results in part order; a single part runs on this thread.
+fn in_parts<T: Sync, R: Send>(items: &[T], parts: usize, f: impl Fn(&[T]) -> R + Sync) -> Vec<R> {
+    let parts = parts.clamp(1, items.len().max(1));
+    if parts == 1 {
+        return vec![f(items)];
+    }
+    on_own_threads(items.chunks(items.len().div_ceil(parts)).collect(), f)
 }
 
 /// `f` of `items` cut into one contiguous chunk per core, results in chunk order.
@@ -696,10 +699,8 @@ impl Trainer {
             }
         }
         let refs: Vec<&Sample> = all.iter().collect();
-        let parts = self.config.batch_parts.clamp(1, refs.len().max(1));
-        let chunk = refs.len().div_ceil(parts).max(1);
         let sigma = self.config.label_sigma;
-        let scores: Vec<f32> = on_own_threads(refs.chunks(chunk).collect(), |part| {
+        let scores: Vec<f32> = in_parts(&refs, self.config.batch_parts, |part| {
             sample_losses(&self.policy, part, sigma)
         })
         .into_iter()
