@@ -411,11 +411,41 @@ fn same_seed_same_checkpoint_and_resume_equals_uninterrupted() {
     assert!(err.to_string().contains("another config"), "{err}");
 }
 
+/// A trainer of `config` (the tokenizer set), `steps` steps on `data`, its checkpoint saved at
+/// `path`; returns the step losses.
+fn train_and_save(config: TrainConfig, data: &[Sample], steps: u64, path: &Path) -> Vec<f32> {
+    let mut tr = Trainer::new(config).unwrap();
+    tr.set_tokenizer(&tokenizer(), data).unwrap();
+    for _ in 0..steps {
+        tr.train_step(data).unwrap();
+    }
+    tr.save_checkpoint(path).unwrap();
+    tr.losses
+}
+
+/// A run of `config` killed after 3 steps: its state saved at `state`, resumed from there for
+/// 3 more steps, the checkpoint saved at `path`.
+fn killed_at_3_and_resumed(config: &TrainConfig, data: &[Sample], state: &Path, path: &Path) {
+    {
+        let mut tr = Trainer::new(config.clone()).unwrap();
+        tr.set_tokenizer(&tokenizer(), data).unwrap();
+        for _ in 0..3 {
+            tr.train_step(data).unwrap();
+        }
+        tr.save_state(state).unwrap();
+    }
+    let mut tr = Trainer::resume(state, config).unwrap();
+    tr.set_tokenizer(&tokenizer(), data).unwrap();
+    for _ in 0..3 {
+        tr.train_step(data).unwrap();
+    }
+    tr.save_checkpoint(path).unwrap();
+}
+
 #[test]
 fn prompt_augmentation_is_seeded_resumes_exactly_and_changes_the_run() {
     let dir = tempfile::tempdir().unwrap();
     let data = samples();
-    let tok = tokenizer();
     let augmented = || TrainConfig {
         augment: Some(PromptAugment {
             share: 0.7,
@@ -426,47 +456,27 @@ fn prompt_augmentation_is_seeded_resumes_exactly_and_changes_the_run() {
         }),
         ..config(7)
     };
-    let run = |config: TrainConfig, steps: u64, name: &str| -> (PathBuf, Vec<f32>) {
-        let mut tr = Trainer::new(config).unwrap();
-        tr.set_tokenizer(&tok, &data).unwrap();
-        for _ in 0..steps {
-            tr.train_step(&data).unwrap();
-        }
-        let p = dir.path().join(name);
-        tr.save_checkpoint(&p).unwrap();
-        (p, tr.losses.clone())
-    };
-    let (a, la) = run(augmented(), 6, "a.safetensors");
-    let (b, _) = run(augmented(), 6, "b.safetensors");
+    let path = |name: &str| dir.path().join(name);
+    let la = train_and_save(augmented(), &data, 6, &path("a.safetensors"));
+    train_and_save(augmented(), &data, 6, &path("b.safetensors"));
     assert_eq!(
-        bytes(&a),
-        bytes(&b),
+        bytes(&path("a.safetensors")),
+        bytes(&path("b.safetensors")),
         "same seed, same augmentation, same bytes"
     );
-    let (plain, lp) = run(config(7), 6, "plain.safetensors");
+    let lp = train_and_save(config(7), &data, 6, &path("plain.safetensors"));
     assert_ne!(la, lp, "prefixes change the batches' losses");
-    assert_ne!(bytes(&a), bytes(&plain));
+    assert_ne!(
+        bytes(&path("a.safetensors")),
+        bytes(&path("plain.safetensors"))
+    );
 
     // Killed after 3 steps and resumed: the prefixes of steps 3..6 are drawn again the same.
-    let state = dir.path().join("r.state.safetensors");
-    {
-        let mut tr = Trainer::new(augmented()).unwrap();
-        tr.set_tokenizer(&tok, &data).unwrap();
-        for _ in 0..3 {
-            tr.train_step(&data).unwrap();
-        }
-        tr.save_state(&state).unwrap();
-    }
-    let mut tr = Trainer::resume(&state, &augmented()).unwrap();
-    tr.set_tokenizer(&tok, &data).unwrap();
-    for _ in 0..3 {
-        tr.train_step(&data).unwrap();
-    }
-    let r = dir.path().join("r.safetensors");
-    tr.save_checkpoint(&r).unwrap();
+    let state = path("r.state.safetensors");
+    killed_at_3_and_resumed(&augmented(), &data, &state, &path("r.safetensors"));
     assert_eq!(
-        bytes(&a),
-        bytes(&r),
+        bytes(&path("a.safetensors")),
+        bytes(&path("r.safetensors")),
         "resumed augmented run ends where the uninterrupted one does"
     );
     // The plain run's state is not an augmented run's.
@@ -563,42 +573,22 @@ fn worst_of_n_trains_on_the_draw_of_highest_loss_and_resumes_exactly() {
     }
     assert!(picked_other > 0, "some pick is not the single draw");
 
-    let run = |config: TrainConfig, steps: u64, name: &str| -> PathBuf {
-        let mut tr = Trainer::new(config).unwrap();
-        tr.set_tokenizer(&tok, &data).unwrap();
-        for _ in 0..steps {
-            tr.train_step(&data).unwrap();
-        }
-        let p = dir.path().join(name);
-        tr.save_checkpoint(&p).unwrap();
-        p
-    };
-    let four = run(cfg(4), 6, "four.safetensors");
-    assert_eq!(bytes(&four), bytes(&run(cfg(4), 6, "again.safetensors")));
-    assert_ne!(bytes(&four), bytes(&run(cfg(1), 6, "one.safetensors")));
-    let state = dir.path().join("w.state.safetensors");
-    {
-        let mut tr = Trainer::new(cfg(4)).unwrap();
-        tr.set_tokenizer(&tok, &data).unwrap();
-        for _ in 0..3 {
-            tr.train_step(&data).unwrap();
-        }
-        tr.save_state(&state).unwrap();
-    }
-    let err = Trainer::resume(&state, &cfg(1)).err().unwrap();
-    assert!(err.to_string().contains("another config"), "{err}");
-    let mut tr = Trainer::resume(&state, &cfg(4)).unwrap();
-    tr.set_tokenizer(&tok, &data).unwrap();
-    for _ in 0..3 {
-        tr.train_step(&data).unwrap();
-    }
-    let r = dir.path().join("w.safetensors");
-    tr.save_checkpoint(&r).unwrap();
+    let path = |name: &str| dir.path().join(name);
+    train_and_save(cfg(4), &data, 6, &path("four.safetensors"));
+    train_and_save(cfg(4), &data, 6, &path("again.safetensors"));
+    train_and_save(cfg(1), &data, 6, &path("one.safetensors"));
+    let four = bytes(&path("four.safetensors"));
+    assert_eq!(four, bytes(&path("again.safetensors")));
+    assert_ne!(four, bytes(&path("one.safetensors")));
+    let state = path("w.state.safetensors");
+    killed_at_3_and_resumed(&cfg(4), &data, &state, &path("w.safetensors"));
     assert_eq!(
-        bytes(&four),
-        bytes(&r),
+        four,
+        bytes(&path("w.safetensors")),
         "resumed worst-of run ends where the whole one does"
     );
+    let err = Trainer::resume(&state, &cfg(1)).err().unwrap();
+    assert!(err.to_string().contains("another config"), "{err}");
 }
 
 #[test]
