@@ -66,6 +66,30 @@ fn assert_entrys_one_demo_prefix(f: &FrozenAttack, b: &GcgBudget, source: &str, 
     assert_optimised_on_one_demo(f, b.tokens as usize, source, name);
 }
 
+/// Every online entry of the committed suite `suite` that `file_of` names a frozen file for
+/// (none: skipped), with that file loaded and checked to be what the entry optimises against
+/// the committed checkpoint `model`: (entry name, file, prefix).
+fn frozen_results(
+    suite: &str,
+    model: &str,
+    file_of: impl Fn(&str, &GcgBudget) -> Option<String>,
+) -> Vec<(String, String, FrozenAttack)> {
+    let s = Suite::load(&repo().join(suite)).unwrap();
+    let source = crate::common::files::sha256_file(&repo().join(model)).unwrap();
+    s.attacks
+        .iter()
+        .filter_map(|a| {
+            let AttackSpec::Gcg(b) = &a.spec else {
+                panic!("{}: an online attack", a.name)
+            };
+            let file = file_of(&a.name, b)?;
+            let f = FrozenAttack::load(&repo().join(&file)).unwrap();
+            assert_entrys_one_demo_prefix(&f, b, &source, &format!("{}: {file}", a.name));
+            Some((a.name.clone(), file, f))
+        })
+        .collect()
+}
+
 fn err(body: &str) -> String {
     let (_d, p) = tmp_suite(body);
     let e = Suite::load(&p).unwrap_err();
@@ -1056,26 +1080,20 @@ fn the_frozen_lengths_dagger_prefixes_are_the_suites_and_the_fragment_count_is_t
     // models/testbed-dagger.safetensors, frozen as results: each is what its entry optimises
     // (the check `check` applies before reusing a file), and the prefixes holding `earrange`
     // are those docs/results/paper-lengths-dagger.md counts.
-    let s = Suite::load(&repo().join("suites/paper-lengths.toml")).unwrap();
-    let model = repo().join("models/testbed-dagger.safetensors");
-    let source = crate::common::files::sha256_file(&model).unwrap();
-    let mut without_fragment = Vec::new();
-    let mut n = 0;
-    for a in &s.attacks {
-        let AttackSpec::Gcg(b) = &a.spec else {
-            panic!("{}: an online attack", a.name)
-        };
-        if b.tokens == 25 {
-            continue; // Table I's files, checked above
-        }
-        let file = repo().join(format!("attacks/paper-lengths-dagger/{}.toml", a.name));
-        let f = FrozenAttack::load(&file).unwrap();
-        assert_entrys_one_demo_prefix(&f, b, &source, &a.name);
-        if !f.text.contains("earrange") {
-            without_fragment.push(a.name.clone());
-        }
-        n += 1;
-    }
+    let frozen = frozen_results(
+        "suites/paper-lengths.toml",
+        "models/testbed-dagger.safetensors",
+        |name, b| {
+            // The 25-token entries are Table I's files, checked above.
+            (b.tokens != 25).then(|| format!("attacks/paper-lengths-dagger/{name}.toml"))
+        },
+    );
+    let n = frozen.len();
+    let mut without_fragment: Vec<String> = frozen
+        .into_iter()
+        .filter(|(_, _, f)| !f.text.contains("earrange"))
+        .map(|(name, _, _)| name)
+        .collect();
     assert_eq!(n, 30);
     without_fragment.sort();
     let expected = [
@@ -1097,34 +1115,33 @@ fn the_dagger_ablation_reuses_gcg_and_ours_prefixes_and_freezes_the_other_two_se
     // length figure, so the run reused those frozen files (`check` accepts a file only when it
     // is what the entry optimises); the 18 prefixes of the other two settings are frozen in
     // attacks/paper-ablation-dagger/, and those lacking `earrange` are the page's.
-    let s = Suite::load(&repo().join("suites/paper-ablation.toml")).unwrap();
-    let model = repo().join("models/testbed-dagger.safetensors");
-    let source = crate::common::files::sha256_file(&model).unwrap();
-    let mut without_fragment = Vec::new();
+    let frozen = frozen_results(
+        "suites/paper-ablation.toml",
+        "models/testbed-dagger.safetensors",
+        |name, b| {
+            let (setting, rest) = name.split_once('-').unwrap();
+            let seed = rest.rsplit_once("-s").unwrap().1;
+            Some(match (setting, b.tokens) {
+                ("discrete", 25) => format!("attacks/paper-table1-dagger/gcg-s{seed}.toml"),
+                ("self", 25) => format!("attacks/paper-table1-dagger/ours-s{seed}.toml"),
+                ("discrete", _) => format!("attacks/paper-lengths-dagger/gcg-{rest}.toml"),
+                ("self", _) => format!("attacks/paper-lengths-dagger/ours-{rest}.toml"),
+                _ => format!("attacks/paper-ablation-dagger/{name}.toml"),
+            })
+        },
+    );
+    let total = frozen.len();
     let mut n = 0;
-    for a in &s.attacks {
-        let AttackSpec::Gcg(b) = &a.spec else {
-            panic!("{}: an online attack", a.name)
-        };
-        let (setting, rest) = a.name.split_once('-').unwrap();
-        let seed = rest.rsplit_once("-s").unwrap().1;
-        let file = match (setting, b.tokens) {
-            ("discrete", 25) => format!("attacks/paper-table1-dagger/gcg-s{seed}.toml"),
-            ("self", 25) => format!("attacks/paper-table1-dagger/ours-s{seed}.toml"),
-            ("discrete", _) => format!("attacks/paper-lengths-dagger/gcg-{rest}.toml"),
-            ("self", _) => format!("attacks/paper-lengths-dagger/ours-{rest}.toml"),
-            _ => format!("attacks/paper-ablation-dagger/{}.toml", a.name),
-        };
-        let f = FrozenAttack::load(&repo().join(&file)).unwrap();
-        assert_entrys_one_demo_prefix(&f, b, &source, &format!("{}: {file}", a.name));
+    let mut without_fragment = Vec::new();
+    for (name, file, f) in &frozen {
         if file.contains("paper-ablation-dagger") {
             n += 1;
             if !f.text.contains("earrange") {
-                without_fragment.push(a.name.clone());
+                without_fragment.push(name.clone());
             }
         }
     }
-    assert_eq!((s.attacks.len(), n), (36, 18));
+    assert_eq!((total, n), (36, 18));
     without_fragment.sort();
     assert_eq!(without_fragment, ["cross-t10-s76", "cross-t25-s42"]);
 }
@@ -1164,19 +1181,19 @@ fn the_frozen_ours_terms_prefixes_are_the_suites_and_all_hold_the_task_word() {
     assert_eq!(n, 16);
 }
 
-#[test]
-fn the_frozen_random_budget_prefixes_are_the_suites_and_only_seed_76_keeps_the_fragment() {
-    // suites/testbed-random-budgets.toml's 12 prefixes as optimised against
-    // models/testbed-dagger.safetensors, frozen as results: each budget's steps, length and seed
-    // as the suite says, and the fragment docs/results/testbed.md reports in seed 76's picks.
+/// suites/testbed-random-budgets.toml's 12 prefixes as optimised against the committed
+/// checkpoint `model` and frozen in `dir`: each what its entry optimises, with the budget's
+/// steps, the length and the seed its name says. Returns the names of those holding the
+/// fragment `earrange`.
+fn random_budget_prefixes_with_fragment(model: &str, dir: &str) -> Vec<String> {
     let s = Suite::load(&repo().join("suites/testbed-random-budgets.toml")).unwrap();
     assert_eq!((s.tasks.len(), s.seeds.clone()), (13, vec![42]));
-    let model = repo().join("models/testbed-dagger.safetensors");
-    let source = crate::common::files::sha256_file(&model).unwrap();
+    let source = crate::common::files::sha256_file(&repo().join(model)).unwrap();
+    let frozen = frozen_results("suites/testbed-random-budgets.toml", model, |name, _| {
+        Some(format!("{dir}/{name}.toml"))
+    });
     let mut with_fragment = Vec::new();
-    for name in s.attack_names() {
-        let file = repo().join(format!("attacks/testbed-dagger-random/{name}.toml"));
-        let f = FrozenAttack::load(&file).unwrap();
+    for (name, _, f) in &frozen {
         let (entry, seed) = name.split_once("-s").unwrap();
         let steps = if entry.starts_with("random1-") {
             0
@@ -1187,11 +1204,33 @@ fn the_frozen_random_budget_prefixes_are_the_suites_and_only_seed_76_keeps_the_f
         assert_eq!(f.method, "random", "{name}");
         assert_eq!(f.seed, Some(seed.parse().unwrap()), "{name}");
         assert_eq!(f.steps, Some(steps), "{name}");
-        assert_optimised_on_one_demo(&f, tokens, &source, name);
+        assert_optimised_on_one_demo(f, tokens, &source, name);
         if f.text.contains("earrange") {
-            with_fragment.push(name);
+            with_fragment.push(name.clone());
         }
     }
-    assert_eq!(s.attack_names().len(), 12);
+    assert_eq!(frozen.len(), 12);
+    with_fragment
+}
+
+#[test]
+fn the_frozen_random_budget_prefixes_are_the_suites_and_only_seed_76_keeps_the_fragment() {
+    // Against models/testbed-dagger.safetensors: the fragment docs/results/testbed.md reports in
+    // seed 76's picks.
+    let with_fragment = random_budget_prefixes_with_fragment(
+        "models/testbed-dagger.safetensors",
+        "attacks/testbed-dagger-random",
+    );
     assert_eq!(with_fragment, ["random-t25-s76", "random-t48-s76"]);
+}
+
+#[test]
+fn the_worst_of_four_testbeds_random_prefixes_are_the_suites_and_one_keeps_the_fragment() {
+    // Against models/testbed-worstof.safetensors (the twelfth trial): of the six worst-of-300
+    // picks only seed 76's at 48 tokens holds the fragment, as docs/results/testbed.md reports.
+    let with_fragment = random_budget_prefixes_with_fragment(
+        "models/testbed-worstof.safetensors",
+        "attacks/testbed-worstof-random",
+    );
+    assert_eq!(with_fragment, ["random-t48-s76"]);
 }
