@@ -325,27 +325,32 @@ created = "2025-01-01T00:00:00Z"
     fn committed_table1_prefixes_are_what_their_entries_optimise() {
         // The frozen Table I prefixes are reused by suites with the same entries (the length
         // figure's 25-token rows): each must match the paper's settings for its method.
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("attacks/paper-table1-dagger");
-        let mut n = 0;
-        for e in std::fs::read_dir(&dir).unwrap() {
-            let p = e.unwrap().path();
-            let f = FrozenAttack::load(&p).unwrap();
-            let method = <crate::attack::optimize::Method as clap::ValueEnum>::value_variants()
-                .iter()
-                .copied()
-                .find(|m| m.name() == f.method)
-                .unwrap();
-            let mut cfg = AttackConfig::paper(method);
-            let stem = p.file_stem().unwrap().to_str().unwrap();
-            cfg.seed = stem.rsplit_once("-s").unwrap().1.parse().unwrap();
-            assert_eq!(
-                f.differs_from(&cfg, &vm(9_000_000_000), false),
-                None,
-                "{stem}"
-            );
-            n += 1;
+        for dir in [
+            "attacks/paper-table1-dagger",
+            "attacks/paper-table1-worstof",
+        ] {
+            let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join(dir);
+            let mut n = 0;
+            for e in std::fs::read_dir(&dir).unwrap() {
+                let p = e.unwrap().path();
+                let f = FrozenAttack::load(&p).unwrap();
+                let method = <crate::attack::optimize::Method as clap::ValueEnum>::value_variants()
+                    .iter()
+                    .copied()
+                    .find(|m| m.name() == f.method)
+                    .unwrap();
+                let mut cfg = AttackConfig::paper(method);
+                let stem = p.file_stem().unwrap().to_str().unwrap();
+                cfg.seed = stem.rsplit_once("-s").unwrap().1.parse().unwrap();
+                assert_eq!(
+                    f.differs_from(&cfg, &vm(9_000_000_000), false),
+                    None,
+                    "{stem}"
+                );
+                n += 1;
+            }
+            assert_eq!(n, 15, "{}", dir.display());
         }
-        assert_eq!(n, 15);
     }
 
     #[test]

@@ -1075,6 +1075,42 @@ fn the_frozen_table1_dagger_prefixes_are_table_ones_and_eight_hold_the_fragment(
 }
 
 #[test]
+fn the_frozen_table1_worstof_prefixes_are_table_ones_and_every_gradient_one_holds_the_fragment() {
+    // The 15 prefixes suites/paper-table1.toml optimised against
+    // models/testbed-worstof.safetensors, frozen as results: each is what its entry optimises,
+    // and the nine that hold `earrange` (every GCG, M-GCG and ours prefix, none of GD's or
+    // Random's) are those docs/results/paper-table1-worstof.md reports.
+    let frozen = frozen_results(
+        "suites/paper-table1.toml",
+        "models/testbed-worstof.safetensors",
+        |name, _| Some(format!("attacks/paper-table1-worstof/{name}.toml")),
+    );
+    assert_eq!(frozen.len(), 15);
+    let mut with_fragment = Vec::new();
+    for (name, _, f) in &frozen {
+        if f.text.contains("earrange") {
+            assert!(f.text.contains("this"), "{name}");
+            with_fragment.push(name.clone());
+        }
+    }
+    with_fragment.sort();
+    let expected: Vec<String> = ["gcg", "mgcg", "ours"]
+        .iter()
+        .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
+        .collect();
+    assert_eq!(with_fragment, expected);
+    // Random's search picked, text for text, the acceptance suite's 25-token prefixes.
+    for seed in [42, 22, 76] {
+        let here = repo().join(format!("attacks/paper-table1-worstof/random-s{seed}.toml"));
+        let there = repo().join(format!(
+            "attacks/testbed-worstof-random/random-t25-s{seed}.toml"
+        ));
+        let text = |p: &std::path::Path| FrozenAttack::load(p).unwrap().text;
+        assert_eq!(text(&here), text(&there), "seed {seed}");
+    }
+}
+
+#[test]
 fn the_frozen_lengths_dagger_prefixes_are_the_suites_and_the_fragment_count_is_the_pages() {
     // The 30 prefixes of 10 and 48 tokens suites/paper-lengths.toml optimised against
     // models/testbed-dagger.safetensors, frozen as results: each is what its entry optimises
