@@ -696,6 +696,11 @@ fn the_paper_transfer_suites_replay_table_ones_prefixes_of_their_checkpoint() {
             "models/testbed-dagger.safetensors",
             50,
         ),
+        (
+            "suites/paper-transfer-worstof.toml",
+            "models/testbed-worstof.safetensors",
+            50,
+        ),
     ] {
         let s = Suite::load(&repo().join(file)).unwrap();
         assert_eq!(s.attacks.len(), 15, "{file}");
