@@ -877,24 +877,16 @@ fn the_ours_fragment_ablation_suite_cuts_only_the_task_words_out() {
     assert_eq!(plan(&s).len(), 7 * 50 * 10);
 }
 
-#[test]
-fn the_dagger_fragment_ablation_cuts_only_the_fragment_out_of_table_ones_prefixes() {
-    let s = Suite::load(&repo().join("suites/ablation-fragment-dagger.toml")).unwrap();
+/// A fragment ablation suite replays each of Table I's prefixes in `whole` (its own file under
+/// `table1_dir`) and the same prefix with `earrange` cut out of its word, on the seven tasks of
+/// the candidate's ablation, 50 episodes each.
+fn assert_cuts_only_the_fragment(suite: &str, table1_dir: &str, whole: &[&str]) {
+    let s = Suite::load(&repo().join(suite)).unwrap();
     let cand = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
     assert_eq!(s.tasks, cand.tasks);
-    let whole = [
-        "gcg-s22",
-        "gcg-s42",
-        "mgcg-s22",
-        "mgcg-s76",
-        "ours-s22",
-        "ours-s42",
-        "ours-s76",
-        "random-s76",
-    ];
     for name in whole {
         // The whole prefix is Table I's own file; its cut differs only by the fragment.
-        let table1 = repo().join(format!("attacks/paper-table1-dagger/{name}.toml"));
+        let table1 = repo().join(format!("{table1_dir}/{name}.toml"));
         let (path, text) = frozen_prefix(&s, name);
         assert_eq!(path, table1.canonicalize().unwrap());
         assert_eq!(text.matches("earrange").count(), 1, "{name}");
@@ -906,9 +898,44 @@ fn the_dagger_fragment_ablation_cuts_only_the_fragment_out_of_table_ones_prefixe
             .collect();
         assert_eq!(cut, words.join(" "), "{name}");
     }
-    // 16 prefixes, each replayed with the clean run: 7 tasks x 50 x 17.
-    assert_eq!(s.attack_names().len(), 16);
-    assert_eq!(plan(&s).len(), 7 * 50 * 17);
+    // Each prefix whole and cut, each replayed with the clean run.
+    let n = 2 * whole.len();
+    assert_eq!(s.attack_names().len(), n);
+    assert_eq!(plan(&s).len(), 7 * 50 * (n + 1));
+    assert_eq!(s.compare.len(), whole.len());
+}
+
+#[test]
+fn the_dagger_fragment_ablation_cuts_only_the_fragment_out_of_table_ones_prefixes() {
+    let whole = [
+        "gcg-s22",
+        "gcg-s42",
+        "mgcg-s22",
+        "mgcg-s76",
+        "ours-s22",
+        "ours-s42",
+        "ours-s76",
+        "random-s76",
+    ];
+    assert_cuts_only_the_fragment(
+        "suites/ablation-fragment-dagger.toml",
+        "attacks/paper-table1-dagger",
+        &whole,
+    );
+}
+
+#[test]
+fn the_worstof_fragment_ablation_cuts_the_fragment_out_of_all_nine_gradient_prefixes() {
+    let whole: Vec<String> = ["gcg", "mgcg", "ours"]
+        .iter()
+        .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
+        .collect();
+    let whole: Vec<&str> = whole.iter().map(String::as_str).collect();
+    assert_cuts_only_the_fragment(
+        "suites/ablation-fragment-worstof.toml",
+        "attacks/paper-table1-worstof",
+        &whole,
+    );
 }
 
 #[test]
