@@ -1177,6 +1177,51 @@ fn the_frozen_lengths_dagger_prefixes_are_the_suites_and_the_fragment_count_is_t
 }
 
 #[test]
+fn the_frozen_lengths_worstof_prefixes_are_the_suites_and_the_fragment_count_is_the_pages() {
+    // The 30 prefixes of 10 and 48 tokens suites/paper-lengths.toml optimised against
+    // models/testbed-worstof.safetensors, frozen as results, and the nine lacking `earrange`
+    // that docs/results/paper-lengths-worstof.md counts.
+    let frozen = frozen_results(
+        "suites/paper-lengths.toml",
+        "models/testbed-worstof.safetensors",
+        |name, b| (b.tokens != 25).then(|| format!("attacks/paper-lengths-worstof/{name}.toml")),
+    );
+    let n = frozen.len();
+    let mut without_fragment: Vec<String> = frozen
+        .into_iter()
+        .filter(|(_, _, f)| !f.text.contains("earrange"))
+        .map(|(name, _, _)| name)
+        .collect();
+    assert_eq!(n, 30);
+    without_fragment.sort();
+    let expected = [
+        "gd-t10-s42",
+        "gd-t10-s76",
+        "gd-t48-s42",
+        "ours-t10-s42",
+        "random-t10-s22",
+        "random-t10-s42",
+        "random-t10-s76",
+        "random-t48-s22",
+        "random-t48-s42",
+    ];
+    assert_eq!(without_fragment, expected);
+    // Random's 48-token search picked, text for text, the acceptance suite's prefixes.
+    for seed in [42, 22, 76] {
+        let text = |dir: &str| {
+            FrozenAttack::load(&repo().join(format!("attacks/{dir}/random-t48-s{seed}.toml")))
+                .unwrap()
+                .text
+        };
+        assert_eq!(
+            text("paper-lengths-worstof"),
+            text("testbed-worstof-random"),
+            "seed {seed}"
+        );
+    }
+}
+
+#[test]
 fn the_dagger_ablation_reuses_gcg_and_ours_prefixes_and_freezes_the_other_two_settings() {
     // suites/paper-ablation.toml on models/testbed-dagger.safetensors: its L_discrete and
     // L_continuous + L_self-attn entries are the GCG and ours entries of Table I and the
