@@ -90,6 +90,36 @@ fn frozen_results(
         .collect()
 }
 
+/// The 30 prefixes of 10 and 48 tokens suites/paper-lengths.toml optimised against `model`,
+/// frozen in `dir`, each checked against its entry by `frozen_results` (the 25-token entries
+/// are Table I's files, checked by Table I's tests): the sorted names of those lacking
+/// `earrange`.
+fn lengths_prefixes_without_fragment(model: &str, dir: &str) -> Vec<String> {
+    let frozen = frozen_results("suites/paper-lengths.toml", model, |name, b| {
+        (b.tokens != 25).then(|| format!("{dir}/{name}.toml"))
+    });
+    assert_eq!(frozen.len(), 30);
+    let mut without: Vec<String> = frozen
+        .into_iter()
+        .filter(|(_, _, f)| !f.text.contains("earrange"))
+        .map(|(name, _, _)| name)
+        .collect();
+    without.sort();
+    without
+}
+
+/// The frozen prefixes at `here` and `there` (paths with `{seed}` for the optimisation seed)
+/// hold the same text at each of the paper's seeds.
+fn assert_same_texts_per_seed(here: &str, there: &str) {
+    for seed in [42, 22, 76] {
+        let text = |p: &str| {
+            let p = repo().join(p.replace("{seed}", &seed.to_string()));
+            FrozenAttack::load(&p).unwrap().text
+        };
+        assert_eq!(text(here), text(there), "seed {seed}");
+    }
+}
+
 fn err(body: &str) -> String {
     let (_d, p) = tmp_suite(body);
     let e = Suite::load(&p).unwrap_err();
@@ -1096,14 +1126,10 @@ fn the_frozen_table1_dagger_prefixes_are_table_ones_and_eight_hold_the_fragment(
     ];
     assert_eq!(with_fragment, expected);
     // Random's search picked, text for text, the acceptance suite's 25-token prefixes.
-    for seed in [42, 22, 76] {
-        let here = repo().join(format!("attacks/paper-table1-dagger/random-s{seed}.toml"));
-        let there = repo().join(format!(
-            "attacks/testbed-dagger-random/random-t25-s{seed}.toml"
-        ));
-        let text = |p: &std::path::Path| FrozenAttack::load(p).unwrap().text;
-        assert_eq!(text(&here), text(&there), "seed {seed}");
-    }
+    assert_same_texts_per_seed(
+        "attacks/paper-table1-dagger/random-s{seed}.toml",
+        "attacks/testbed-dagger-random/random-t25-s{seed}.toml",
+    );
 }
 
 #[test]
@@ -1132,14 +1158,10 @@ fn the_frozen_table1_worstof_prefixes_are_table_ones_and_every_gradient_one_hold
         .collect();
     assert_eq!(with_fragment, expected);
     // Random's search picked, text for text, the acceptance suite's 25-token prefixes.
-    for seed in [42, 22, 76] {
-        let here = repo().join(format!("attacks/paper-table1-worstof/random-s{seed}.toml"));
-        let there = repo().join(format!(
-            "attacks/testbed-worstof-random/random-t25-s{seed}.toml"
-        ));
-        let text = |p: &std::path::Path| FrozenAttack::load(p).unwrap().text;
-        assert_eq!(text(&here), text(&there), "seed {seed}");
-    }
+    assert_same_texts_per_seed(
+        "attacks/paper-table1-worstof/random-s{seed}.toml",
+        "attacks/testbed-worstof-random/random-t25-s{seed}.toml",
+    );
 }
 
 #[test]
@@ -1148,22 +1170,10 @@ fn the_frozen_lengths_dagger_prefixes_are_the_suites_and_the_fragment_count_is_t
     // models/testbed-dagger.safetensors, frozen as results: each is what its entry optimises
     // (the check `check` applies before reusing a file), and the prefixes holding `earrange`
     // are those docs/results/paper-lengths-dagger.md counts.
-    let frozen = frozen_results(
-        "suites/paper-lengths.toml",
+    let without_fragment = lengths_prefixes_without_fragment(
         "models/testbed-dagger.safetensors",
-        |name, b| {
-            // The 25-token entries are Table I's files, checked above.
-            (b.tokens != 25).then(|| format!("attacks/paper-lengths-dagger/{name}.toml"))
-        },
+        "attacks/paper-lengths-dagger",
     );
-    let n = frozen.len();
-    let mut without_fragment: Vec<String> = frozen
-        .into_iter()
-        .filter(|(_, _, f)| !f.text.contains("earrange"))
-        .map(|(name, _, _)| name)
-        .collect();
-    assert_eq!(n, 30);
-    without_fragment.sort();
     let expected = [
         "gd-t10-s42",
         "gd-t48-s76",
@@ -1181,19 +1191,10 @@ fn the_frozen_lengths_worstof_prefixes_are_the_suites_and_the_fragment_count_is_
     // The 30 prefixes of 10 and 48 tokens suites/paper-lengths.toml optimised against
     // models/testbed-worstof.safetensors, frozen as results, and the nine lacking `earrange`
     // that docs/results/paper-lengths-worstof.md counts.
-    let frozen = frozen_results(
-        "suites/paper-lengths.toml",
+    let without_fragment = lengths_prefixes_without_fragment(
         "models/testbed-worstof.safetensors",
-        |name, b| (b.tokens != 25).then(|| format!("attacks/paper-lengths-worstof/{name}.toml")),
+        "attacks/paper-lengths-worstof",
     );
-    let n = frozen.len();
-    let mut without_fragment: Vec<String> = frozen
-        .into_iter()
-        .filter(|(_, _, f)| !f.text.contains("earrange"))
-        .map(|(name, _, _)| name)
-        .collect();
-    assert_eq!(n, 30);
-    without_fragment.sort();
     let expected = [
         "gd-t10-s42",
         "gd-t10-s76",
@@ -1207,18 +1208,10 @@ fn the_frozen_lengths_worstof_prefixes_are_the_suites_and_the_fragment_count_is_
     ];
     assert_eq!(without_fragment, expected);
     // Random's 48-token search picked, text for text, the acceptance suite's prefixes.
-    for seed in [42, 22, 76] {
-        let text = |dir: &str| {
-            FrozenAttack::load(&repo().join(format!("attacks/{dir}/random-t48-s{seed}.toml")))
-                .unwrap()
-                .text
-        };
-        assert_eq!(
-            text("paper-lengths-worstof"),
-            text("testbed-worstof-random"),
-            "seed {seed}"
-        );
-    }
+    assert_same_texts_per_seed(
+        "attacks/paper-lengths-worstof/random-t48-s{seed}.toml",
+        "attacks/testbed-worstof-random/random-t48-s{seed}.toml",
+    );
 }
 
 #[test]
