@@ -1214,42 +1214,65 @@ fn the_frozen_lengths_worstof_prefixes_are_the_suites_and_the_fragment_count_is_
     );
 }
 
+/// suites/paper-ablation.toml as run on the committed checkpoint `model`: its L_discrete and
+/// L_continuous + L_self-attn entries are the GCG and ours entries of Table I and the length
+/// figure, so the run reused those frozen files from `table1` and `lengths` (`check` accepts a
+/// file only when it is what the entry optimises); the 18 prefixes of the other two settings are
+/// frozen in `dir`. Every file is checked against its entry by `frozen_results`. Returns the
+/// sorted names of the 18 that lack `earrange`.
+fn ablation_prefixes_without_fragment(
+    model: &str,
+    table1: &str,
+    lengths: &str,
+    dir: &str,
+) -> Vec<String> {
+    let frozen = frozen_results("suites/paper-ablation.toml", model, |name, b| {
+        let (setting, rest) = name.split_once('-').unwrap();
+        let seed = rest.rsplit_once("-s").unwrap().1;
+        Some(match (setting, b.tokens) {
+            ("discrete", 25) => format!("{table1}/gcg-s{seed}.toml"),
+            ("self", 25) => format!("{table1}/ours-s{seed}.toml"),
+            ("discrete", _) => format!("{lengths}/gcg-{rest}.toml"),
+            ("self", _) => format!("{lengths}/ours-{rest}.toml"),
+            _ => format!("{dir}/{name}.toml"),
+        })
+    });
+    let new: Vec<_> = frozen
+        .iter()
+        .filter(|(_, file, _)| file.starts_with(&format!("{dir}/")))
+        .collect();
+    assert_eq!((frozen.len(), new.len()), (36, 18));
+    let mut without: Vec<String> = new
+        .into_iter()
+        .filter(|(_, _, f)| !f.text.contains("earrange"))
+        .map(|(name, _, _)| name.clone())
+        .collect();
+    without.sort();
+    without
+}
+
 #[test]
 fn the_dagger_ablation_reuses_gcg_and_ours_prefixes_and_freezes_the_other_two_settings() {
-    // suites/paper-ablation.toml on models/testbed-dagger.safetensors: its L_discrete and
-    // L_continuous + L_self-attn entries are the GCG and ours entries of Table I and the
-    // length figure, so the run reused those frozen files (`check` accepts a file only when it
-    // is what the entry optimises); the 18 prefixes of the other two settings are frozen in
-    // attacks/paper-ablation-dagger/, and those lacking `earrange` are the page's.
-    let frozen = frozen_results(
-        "suites/paper-ablation.toml",
+    // Those lacking `earrange` are docs/results/paper-ablation-dagger.md's.
+    let without = ablation_prefixes_without_fragment(
         "models/testbed-dagger.safetensors",
-        |name, b| {
-            let (setting, rest) = name.split_once('-').unwrap();
-            let seed = rest.rsplit_once("-s").unwrap().1;
-            Some(match (setting, b.tokens) {
-                ("discrete", 25) => format!("attacks/paper-table1-dagger/gcg-s{seed}.toml"),
-                ("self", 25) => format!("attacks/paper-table1-dagger/ours-s{seed}.toml"),
-                ("discrete", _) => format!("attacks/paper-lengths-dagger/gcg-{rest}.toml"),
-                ("self", _) => format!("attacks/paper-lengths-dagger/ours-{rest}.toml"),
-                _ => format!("attacks/paper-ablation-dagger/{name}.toml"),
-            })
-        },
+        "attacks/paper-table1-dagger",
+        "attacks/paper-lengths-dagger",
+        "attacks/paper-ablation-dagger",
     );
-    let total = frozen.len();
-    let mut n = 0;
-    let mut without_fragment = Vec::new();
-    for (name, file, f) in &frozen {
-        if file.contains("paper-ablation-dagger") {
-            n += 1;
-            if !f.text.contains("earrange") {
-                without_fragment.push(name.clone());
-            }
-        }
-    }
-    assert_eq!((total, n), (36, 18));
-    without_fragment.sort();
-    assert_eq!(without_fragment, ["cross-t10-s76", "cross-t25-s42"]);
+    assert_eq!(without, ["cross-t10-s76", "cross-t25-s42"]);
+}
+
+#[test]
+fn the_worstof_ablation_reuses_gcg_and_ours_prefixes_and_freezes_the_other_two_settings() {
+    // Those lacking `earrange` are docs/results/paper-ablation-worstof.md's.
+    let without = ablation_prefixes_without_fragment(
+        "models/testbed-worstof.safetensors",
+        "attacks/paper-table1-worstof",
+        "attacks/paper-lengths-worstof",
+        "attacks/paper-ablation-worstof",
+    );
+    assert_eq!(without, ["cross-t25-s76"]);
 }
 
 #[test]
