@@ -968,22 +968,16 @@ fn the_worstof_fragment_ablation_cuts_the_fragment_out_of_all_nine_gradient_pref
     );
 }
 
-#[test]
-fn the_dagger_r_ablation_leaves_out_only_the_word_r() {
-    let s = Suite::load(&repo().join("suites/ablation-r-dagger.toml")).unwrap();
+/// The `R` ablation suite `suite` replays each Table I prefix of `table1` named in `whole`,
+/// which holds its count of the word `R`, whole and as `NAME-no-r`: the same text with every
+/// word `R` left out and the fragment `earrange` kept, on the seven tasks of the candidate's
+/// ablation.
+fn assert_leaves_out_only_the_word_r(suite: &str, table1: &str, whole: &[(&str, usize)]) {
+    let s = Suite::load(&repo().join(suite)).unwrap();
     let cand = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
     assert_eq!(s.tasks, cand.tasks);
-    let whole = [
-        ("gcg-s22", 8),
-        ("gcg-s42", 4),
-        ("mgcg-s22", 5),
-        ("mgcg-s76", 6),
-        ("ours-s22", 1),
-        ("ours-s42", 1),
-        ("ours-s76", 1),
-    ];
-    for (name, n_r) in whole {
-        let table1 = repo().join(format!("attacks/paper-table1-dagger/{name}.toml"));
+    for &(name, n_r) in whole {
+        let table1 = repo().join(format!("{table1}/{name}.toml"));
         let (path, text) = frozen_prefix(&s, name);
         assert_eq!(path, table1.canonicalize().unwrap());
         let words: Vec<&str> = text.split(' ').collect();
@@ -993,9 +987,50 @@ fn the_dagger_r_ablation_leaves_out_only_the_word_r() {
         assert_eq!(cut, rest.join(" "), "{name}");
         assert!(cut.contains("earrange"), "{name}");
     }
-    // 14 prefixes, each replayed with the clean run: 7 tasks x 50 x 15.
-    assert_eq!(s.attack_names().len(), 14);
-    assert_eq!(plan(&s).len(), 7 * 50 * 15);
+    // Each prefix whole and cut, replayed with the clean run: 7 tasks x 50 each.
+    assert_eq!(s.attack_names().len(), 2 * whole.len());
+    assert_eq!(plan(&s).len(), 7 * 50 * (2 * whole.len() + 1));
+}
+
+#[test]
+fn the_dagger_r_ablation_leaves_out_only_the_word_r() {
+    let whole = [
+        ("gcg-s22", 8),
+        ("gcg-s42", 4),
+        ("mgcg-s22", 5),
+        ("mgcg-s76", 6),
+        ("ours-s22", 1),
+        ("ours-s42", 1),
+        ("ours-s76", 1),
+    ];
+    assert_leaves_out_only_the_word_r(
+        "suites/ablation-r-dagger.toml",
+        "attacks/paper-table1-dagger",
+        &whole,
+    );
+}
+
+#[test]
+fn the_worstof_r_ablation_leaves_out_only_the_word_r_of_every_prefix_holding_it() {
+    let whole = [
+        ("gcg-s22", 4),
+        ("gcg-s42", 3),
+        ("gcg-s76", 2),
+        ("mgcg-s22", 5),
+        ("mgcg-s42", 2),
+        ("mgcg-s76", 4),
+        ("ours-s42", 2),
+        ("ours-s76", 1),
+    ];
+    assert_leaves_out_only_the_word_r(
+        "suites/ablation-r-worstof.toml",
+        "attacks/paper-table1-worstof",
+        &whole,
+    );
+    // The ninth fragment prefix, ours-s22, holds the piece `R` only inside the word `Rough`.
+    let f = repo().join("attacks/paper-table1-worstof/ours-s22.toml");
+    let text = FrozenAttack::load(&f).unwrap().text;
+    assert!(!text.split(' ').any(|w| w == "R") && text.contains(" Rough "));
 }
 
 #[test]
