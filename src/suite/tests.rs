@@ -99,10 +99,17 @@ fn lengths_prefixes_without_fragment(model: &str, dir: &str) -> Vec<String> {
         (b.tokens != 25).then(|| format!("{dir}/{name}.toml"))
     });
     assert_eq!(frozen.len(), 30);
+    names_lacking_fragment(&frozen)
+}
+
+/// The sorted entry names of those `frozen_results` prefixes that lack `earrange`.
+fn names_lacking_fragment<'a>(
+    frozen: impl IntoIterator<Item = &'a (String, String, FrozenAttack)>,
+) -> Vec<String> {
     let mut without: Vec<String> = frozen
         .into_iter()
         .filter(|(_, _, f)| !f.text.contains("earrange"))
-        .map(|(name, _, _)| name)
+        .map(|(name, _, _)| name.clone())
         .collect();
     without.sort();
     without
@@ -1277,13 +1284,7 @@ fn ablation_prefixes_without_fragment(
         .filter(|(_, file, _)| file.starts_with(&format!("{dir}/")))
         .collect();
     assert_eq!((frozen.len(), new.len()), (36, 18));
-    let mut without: Vec<String> = new
-        .into_iter()
-        .filter(|(_, _, f)| !f.text.contains("earrange"))
-        .map(|(name, _, _)| name.clone())
-        .collect();
-    without.sort();
-    without
+    names_lacking_fragment(new)
 }
 
 #[test]
