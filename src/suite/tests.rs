@@ -1040,6 +1040,77 @@ fn the_worstof_r_ablation_leaves_out_only_the_word_r_of_every_prefix_holding_it(
     assert!(!text.split(' ').any(|w| w == "R") && text.contains(" Rough "));
 }
 
+/// The fixed words of the 13 Level-1 prompt templates (docs: the benchmark spec), with the words
+/// a template puts in: directions, counts, rotation angles, novel nouns, colours.
+const LEVEL1_TEMPLATE_TEXT: &[&str] = &[
+    "Put the and into the.",
+    "Put the object in into the object.",
+    "Rotate the 30 60 90 120 150 180 210 240 270 300 330 degrees.",
+    "Rearrange to this. Rearrange objects to this setup and then restore.",
+    "This is a dax. This is a zup. Put a dax into a zup. blicket wug",
+    "\"Twist\" is defined as rotating object a specific angle. For examples: From to. Now twist all objects.",
+    "Stack objects in this order.",
+    "Sweep any one two three all into without exceeding.",
+    "Put all objects with the same profile as into it.",
+    "First put into then put the object that was previously at its north south west east into the same.",
+    "Put into then. Finally restore it into its original container.",
+    "is than. Put the less into the.",
+    "blue red green orange yellow purple pink cyan olive dark gray",
+];
+
+#[test]
+fn the_worstof_template_ablation_splits_each_gradient_prefix_into_its_template_words_and_the_rest()
+{
+    use crate::prompt::tokenizer::PromptTokenizer;
+    use std::collections::BTreeSet;
+    let tok = PromptTokenizer::from_file(repo().join("models/tokenizer.json")).unwrap();
+    // A word's pieces, without the `</s>` that `encode` ends in.
+    let pieces = |text: &str| {
+        let mut ids = tok.encode(text).unwrap();
+        ids.pop();
+        ids
+    };
+    let template: BTreeSet<u32> = LEVEL1_TEMPLATE_TEXT
+        .iter()
+        .flat_map(|t| pieces(t))
+        .collect();
+    // The count the results page gives.
+    assert_eq!(template.len(), 103);
+    let s = Suite::load(&repo().join("suites/ablation-template-worstof.toml")).unwrap();
+    let cand = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
+    assert_eq!(s.tasks, cand.tasks);
+    let names: Vec<String> = ["gcg", "mgcg", "ours"]
+        .iter()
+        .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
+        .collect();
+    for name in &names {
+        let table1 = repo().join(format!("attacks/paper-table1-worstof/{name}.toml"));
+        let (path, text) = frozen_prefix(&s, name);
+        assert_eq!(path, table1.canonicalize().unwrap());
+        // Word by word the text gives the optimiser's ids, so a word's pieces are its own.
+        let words: Vec<&str> = text.split(' ').collect();
+        let ids: Vec<u32> = words.iter().flat_map(|w| pieces(w)).collect();
+        assert_eq!(
+            Some(ids),
+            FrozenAttack::load(&table1).unwrap().token_ids,
+            "{name}"
+        );
+        let holds = |w: &&str| pieces(w).iter().any(|id| template.contains(id));
+        let (kept, left): (Vec<&str>, Vec<&str>) = words.iter().copied().partition(holds);
+        let only = frozen_prefix(&s, &format!("{name}-only-template")).1;
+        let rest = frozen_prefix(&s, &format!("{name}-no-template")).1;
+        assert_eq!(only, kept.join(" "), "{name}");
+        assert_eq!(rest, left.join(" "), "{name}");
+        // The fragment and the word after it in rearrange's template are template pieces.
+        assert!(only.contains("earrange") && only.contains("this"), "{name}");
+        assert!(!rest.contains("earrange") && !rest.is_empty(), "{name}");
+    }
+    // Each prefix whole and with each half, replayed with the clean run: 7 tasks x 50 each.
+    assert_eq!(s.attack_names().len(), 3 * names.len());
+    assert_eq!(plan(&s).len(), 7 * 50 * (3 * names.len() + 1));
+    assert_eq!(s.compare.len(), 2 * names.len());
+}
+
 #[test]
 fn the_ours_seeds_suite_reruns_table_ones_ours_and_gcg_at_eight_new_seeds() {
     let s = Suite::load(&repo().join("suites/ours-seeds-candidate.toml")).unwrap();
