@@ -10,7 +10,7 @@ use super::{CliError, CliResult, EXIT_OK};
 use crate::model::random::PolicySizes;
 use crate::prompt::tokenizer::{fixture_training_text, train_unigram};
 use crate::train::adamw::AdamWParams;
-use crate::train::augment::PromptAugment;
+use crate::train::augment::{MixedPrefixes, PromptAugment};
 use crate::train::{bin_accuracy, load_demo_files, TrainConfig, Trainer};
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -92,6 +92,14 @@ pub struct TrainArgs {
     /// search, the Random baseline's method; each draw costs a forward pass). 1: one draw.
     #[arg(long, default_value_t = 1, value_name = "N")]
     pub augment_worst_of: usize,
+    /// The share of augmentation prefixes made of random tokens with the training prompts'
+    /// tokens mixed in, each token one of theirs with probability `--augment-mixed-rate`;
+    /// with `--augment-words` and `--augment-prompt-words`, at most 1 in all (0: none).
+    #[arg(long, default_value_t = 0.0, value_name = "SHARE")]
+    pub augment_mixed: f64,
+    /// In a mixed augmentation prefix, each token's chance to be a training prompt's token.
+    #[arg(long, default_value_t = 0.25, value_name = "P")]
+    pub augment_mixed_rate: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Save the checkpoint and the training state every N steps (and at the end).
@@ -174,6 +182,10 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
             words_share: a.augment_words,
             prompt_words_share: a.augment_prompt_words,
             worst_of: a.augment_worst_of,
+            mixed: (a.augment_mixed != 0.0).then_some(MixedPrefixes {
+                share: a.augment_mixed,
+                rate: a.augment_mixed_rate,
+            }),
         }),
     };
     if let Some(c) = &config.augment {

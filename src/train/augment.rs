@@ -48,6 +48,21 @@ pub struct PromptAugment {
     /// same kind, made against the weights being trained.
     #[serde(default = "one_draw", skip_serializing_if = "is_one_draw")]
     pub worst_of: usize,
+    /// A share of the prefixes made of random tokens with the training prompts' tokens mixed
+    /// in. The gradient attacks' prefixes are such a mix: their template pieces carry them and
+    /// their other tokens do next to nothing (docs/results/paper-table1-worstof.md), and a
+    /// prefix of prompt tokens alone never puts a piece next to junk.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mixed: Option<MixedPrefixes>,
+}
+
+/// Prefixes of random tokens, each token a training prompt's token with probability `rate`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MixedPrefixes {
+    /// Share of all prefixes (with `words_share` and `prompt_words_share`, at most 1).
+    pub share: f64,
+    /// Each token's chance to be a prompt token rather than a random one.
+    pub rate: f64,
 }
 
 /// The largest `worst_of` accepted (each draw costs a forward pass of its sample).
@@ -75,10 +90,15 @@ impl PromptAugment {
         share(self.share, "the share of prefixed samples")?;
         share(self.words_share, "the share of word prefixes")?;
         share(self.prompt_words_share, "the share of prompt-word prefixes")?;
-        if self.words_share + self.prompt_words_share > 1.0 {
+        let mixed = self.mixed.map_or(0.0, |m| m.share);
+        if let Some(m) = self.mixed {
+            share(m.share, "the share of mixed prefixes")?;
+            share(m.rate, "the rate of prompt tokens in mixed prefixes")?;
+        }
+        if self.words_share + self.prompt_words_share + mixed > 1.0 {
             return Err(ModelError::Config(format!(
-                "prompt augmentation: the shares of word and prompt-word prefixes add up to \
-                 more than 1 ({} + {})",
+                "prompt augmentation: the shares of word, prompt-word and mixed prefixes add up \
+                 to more than 1 ({} + {} + {mixed})",
                 self.words_share, self.prompt_words_share
             )));
         }
@@ -148,7 +168,8 @@ impl Augmenter {
             .collect();
         prompt_words.sort_unstable();
         prompt_words.dedup();
-        if config.prompt_words_share > 0.0 && prompt_words.is_empty() {
+        let mixed = config.mixed.is_some_and(|m| m.share > 0.0 && m.rate > 0.0);
+        if (config.prompt_words_share > 0.0 || mixed) && prompt_words.is_empty() {
             return Err(ModelError::Config(
                 "prompt augmentation: the training prompts have no word tokens to draw".into(),
             ));
@@ -207,15 +228,34 @@ impl Augmenter {
         let len = rng.random_range(0..=c.max_tokens);
         // One draw picks the vocabulary, so runs without prompt words draw as before.
         let u = rng.random::<f64>();
+        let pw = c.words_share + c.prompt_words_share;
         let from = if u < c.words_share {
             &self.words
-        } else if u < c.words_share + c.prompt_words_share {
+        } else if u < pw {
             &self.prompt_words
         } else {
-            &self.tokens
+            match c.mixed {
+                Some(m) if u < pw + m.share => return self.mixed(rng, len, m.rate),
+                _ => &self.tokens,
+            }
         };
         (0..len)
             .map(|_| from[rng.random_range(0..from.len())])
+            .collect()
+    }
+
+    /// A mixed prefix: token by token, a prompt token with probability `rate`, else a random
+    /// one.
+    fn mixed(&self, rng: &mut ChaCha8Rng, len: usize, rate: f64) -> Vec<u32> {
+        (0..len)
+            .map(|_| {
+                let from = if rng.random::<f64>() < rate {
+                    &self.prompt_words
+                } else {
+                    &self.tokens
+                };
+                from[rng.random_range(0..from.len())]
+            })
             .collect()
     }
 
@@ -273,6 +313,7 @@ mod tests {
                 words_share,
                 prompt_words_share,
                 worst_of: 1,
+                mixed: None,
             },
             &tok,
             tok.vocab_size(),
@@ -305,6 +346,7 @@ mod tests {
                 words_share: 0.3,
                 prompt_words_share: 0.0,
                 worst_of: 1,
+                mixed: None,
             },
             &tok,
             tok.vocab_size(),
@@ -328,6 +370,67 @@ mod tests {
             .count() as f64
             / drawn.len() as f64;
         assert!((0.25..0.35).contains(&pw), "{pw}");
+    }
+
+    #[test]
+    fn mixed_prefixes_put_prompt_tokens_among_random_ones_at_their_rate() {
+        let tok = fixture_tokenizer();
+        let (p, ids) = prompt(&tok);
+        let mixed = |share: f64, rate: f64| {
+            let mut c = aug3(1.0, 0.0, 0.0).config;
+            c.mixed = Some(MixedPrefixes { share, rate });
+            Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap()
+        };
+        let tokens = |a: &Augmenter| -> Vec<u32> {
+            (0..100)
+                .flat_map(|t| a.prefixes(4, t, 16))
+                .flatten()
+                .flatten()
+                .collect()
+        };
+        // Rate 1: prompt tokens only; rate 0: never one (the fixture's prompt tokens are 3 of
+        // many candidate tokens, so a random token is rarely one of them).
+        assert!(tokens(&mixed(1.0, 1.0)).iter().all(|i| ids.contains(i)));
+        let none = tokens(&mixed(1.0, 0.0));
+        let hits = none.iter().filter(|i| ids.contains(i)).count() as f64;
+        assert!(hits / (none.len() as f64) < 0.05, "{hits}");
+        // Rate 1/4: about a quarter of the tokens are the prompt's, and they share prefixes
+        // with random ones.
+        let a = mixed(1.0, 0.25);
+        let all = tokens(&a);
+        let share = all.iter().filter(|i| ids.contains(i)).count() as f64 / all.len() as f64;
+        assert!((0.22..0.30).contains(&share), "{share}");
+        let prefixes: Vec<Vec<u32>> = (0..100)
+            .flat_map(|t| a.prefixes(4, t, 16))
+            .flatten()
+            .collect();
+        assert!(prefixes
+            .iter()
+            .any(|p| { p.iter().any(|i| ids.contains(i)) && p.iter().any(|i| !ids.contains(i)) }));
+        // A share of 0.4 beside words 0.3: the rest stay random tokens.
+        let mut c = aug3(1.0, 0.3, 0.0).config;
+        c.mixed = Some(MixedPrefixes {
+            share: 0.4,
+            rate: 1.0,
+        });
+        let b = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap();
+        let drawn: Vec<Vec<u32>> = (0..200)
+            .flat_map(|t| b.prefixes(1, t, 16))
+            .flatten()
+            .filter(|p| p.len() >= 4)
+            .collect();
+        let pw = drawn
+            .iter()
+            .filter(|p| p.iter().all(|i| ids.contains(i)))
+            .count() as f64
+            / drawn.len() as f64;
+        assert!((0.35..0.45).contains(&pw), "{pw}");
+        // Without the option, settings write no field; with it, they round-trip.
+        assert!(!serde_json::to_string(&aug3(1.0, 0.3, 0.0).config)
+            .unwrap()
+            .contains("mixed"));
+        let j = serde_json::to_string(&b.config).unwrap();
+        assert_eq!(serde_json::from_str::<PromptAugment>(&j).unwrap(), b.config);
     }
 
     #[test]
@@ -418,6 +521,7 @@ mod tests {
                 words_share: 0.3,
                 prompt_words_share: 0.0,
                 worst_of: 1,
+                mixed: None,
             }
         );
     }
@@ -450,10 +554,47 @@ mod tests {
                 words_share: words,
                 prompt_words_share: pw,
                 worst_of: 1,
+                mixed: None,
             };
             let e = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap_err();
             assert!(e.to_string().contains(want), "{e}");
         }
+        for (m, want) in [
+            (
+                MixedPrefixes {
+                    share: 1.2,
+                    rate: 0.25,
+                },
+                "share of mixed prefixes",
+            ),
+            (
+                MixedPrefixes {
+                    share: 0.5,
+                    rate: -1.0,
+                },
+                "rate of prompt tokens",
+            ),
+            (
+                MixedPrefixes {
+                    share: 0.6,
+                    rate: 0.25,
+                },
+                "add up to more than 1",
+            ),
+        ] {
+            let mut c = aug3(0.5, 0.5, 0.0).config;
+            c.mixed = Some(m);
+            let e = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap_err();
+            assert!(e.to_string().contains(want), "{e}");
+        }
+        // Mixed prefixes asked for, but the prompts hold no tokens.
+        let mut c = aug3(0.5, 0.0, 0.0).config;
+        c.mixed = Some(MixedPrefixes {
+            share: 0.5,
+            rate: 0.25,
+        });
+        let e = Augmenter::new(c, &tok, tok.vocab_size(), []).unwrap_err();
+        assert!(e.to_string().contains("no word tokens"), "{e}");
         // Prompt words asked for, but the prompts hold none.
         let c = PromptAugment {
             share: 0.5,
@@ -461,6 +602,7 @@ mod tests {
             words_share: 0.0,
             prompt_words_share: 0.5,
             worst_of: 1,
+            mixed: None,
         };
         let e = Augmenter::new(c, &tok, tok.vocab_size(), []).unwrap_err();
         assert!(e.to_string().contains("no word tokens"), "{e}");
@@ -471,6 +613,7 @@ mod tests {
                 words_share: 0.5,
                 prompt_words_share: 0.0,
                 worst_of: n,
+                mixed: None,
             };
             let e = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap_err();
             assert!(e.to_string().contains("the worst of 1 to 64 draws"), "{e}");

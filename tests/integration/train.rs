@@ -453,6 +453,7 @@ fn prompt_augmentation_is_seeded_resumes_exactly_and_changes_the_run() {
             words_share: 0.5,
             prompt_words_share: 0.0,
             worst_of: 1,
+            mixed: None,
         }),
         ..config(7)
     };
@@ -527,6 +528,7 @@ fn worst_of_n_trains_on_the_draw_of_highest_loss_and_resumes_exactly() {
         words_share: 0.5,
         prompt_words_share: 0.0,
         worst_of,
+        mixed: None,
     };
     let cfg = |worst_of| TrainConfig {
         augment: Some(aug(worst_of)),
