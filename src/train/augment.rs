@@ -4,11 +4,11 @@
 //! nothing, so that only an optimised prefix moves it (the released VIMA's behaviour).
 //!
 //! A prefix is made of one of three vocabularies: random tokens of the attack's candidate
-//! vocabulary, whole words, or the training prompts' own tokens in random order. The last is
-//! there because the prefix that broke the testbed most was not junk but a task word out of
-//! place: the worst of 300 random prefixes (the paper's Random baseline, seed 76) broke 98% of
-//! the fourth trial's clean follow_order successes through one fragment of "rearrange"
-//! (docs/results/testbed.md).
+//! vocabulary, whole words, or the training prompts' own tokens in random order; or of a mix of
+//! the first and the last, token by token (`mixed`). The prompt tokens are there because the
+//! prefix that broke the testbed most was not junk but a task word out of place: the worst of
+//! 300 random prefixes (the paper's Random baseline, seed 76) broke 98% of the fourth trial's
+//! clean follow_order successes through one fragment of "rearrange" (docs/results/testbed.md).
 //!
 //! The draws of step `t` come from a ChaCha stream keyed by (seed, t), in batch order, so a
 //! resumed run augments exactly as an uninterrupted one.
