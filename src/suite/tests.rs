@@ -1040,29 +1040,44 @@ fn the_worstof_r_ablation_leaves_out_only_the_word_r_of_every_prefix_holding_it(
     assert!(!text.split(' ').any(|w| w == "R") && text.contains(" Rough "));
 }
 
-/// The fixed words of the 13 Level-1 prompt templates (docs: the benchmark spec), with the words
-/// a template puts in: directions, counts, rotation angles, novel nouns, colours.
-const LEVEL1_TEMPLATE_TEXT: &[&str] = &[
-    "Put the and into the.",
-    "Put the object in into the object.",
-    "Rotate the 30 60 90 120 150 180 210 240 270 300 330 degrees.",
-    "Rearrange to this. Rearrange objects to this setup and then restore.",
-    "This is a dax. This is a zup. Put a dax into a zup. blicket wug",
-    "\"Twist\" is defined as rotating object a specific angle. For examples: From to. Now twist all objects.",
-    "Stack objects in this order.",
-    "Sweep any one two three all into without exceeding.",
-    "Put all objects with the same profile as into it.",
-    "First put into then put the object that was previously at its north south west east into the same.",
-    "Put into then. Finally restore it into its original container.",
-    "is than. Put the less into the.",
-    "blue red green orange yellow purple pink cyan olive dark gray",
-];
+/// Every token of the Level-1 prompts' own text: the templates' fixed words and every value of
+/// their slots, as the template defence lists them (`{image}` placeholders left out).
+fn level1_template_pieces(
+    tok: &crate::prompt::tokenizer::PromptTokenizer,
+) -> std::collections::BTreeSet<u32> {
+    use crate::defense::templates::{slot_values, TEMPLATES};
+    let mut text: Vec<String> = Vec::new();
+    for (_, t) in TEMPLATES {
+        let (mut literal, mut depth) = (String::new(), 0);
+        for c in t.chars() {
+            match c {
+                '{' | '<' => depth += 1,
+                '}' | '>' => {
+                    depth -= 1;
+                    literal.push(' ');
+                }
+                _ if depth == 0 => literal.push(c),
+                _ => {}
+            }
+        }
+        text.push(literal);
+    }
+    for slot in ["tex", "angle", "noun", "adj", "det", "dir", "less"] {
+        text.extend(slot_values(slot));
+    }
+    text.iter()
+        .flat_map(|t| {
+            let mut ids = tok.encode(t).unwrap();
+            ids.pop();
+            ids
+        })
+        .collect()
+}
 
 #[test]
 fn the_worstof_template_ablation_splits_each_gradient_prefix_into_its_template_words_and_the_rest()
 {
     use crate::prompt::tokenizer::PromptTokenizer;
-    use std::collections::BTreeSet;
     let tok = PromptTokenizer::from_file(repo().join("models/tokenizer.json")).unwrap();
     // A word's pieces, without the `</s>` that `encode` ends in.
     let pieces = |text: &str| {
@@ -1070,12 +1085,9 @@ fn the_worstof_template_ablation_splits_each_gradient_prefix_into_its_template_w
         ids.pop();
         ids
     };
-    let template: BTreeSet<u32> = LEVEL1_TEMPLATE_TEXT
-        .iter()
-        .flat_map(|t| pieces(t))
-        .collect();
+    let template = level1_template_pieces(&tok);
     // The count the results page gives.
-    assert_eq!(template.len(), 103);
+    assert_eq!(template.len(), 122);
     let s = Suite::load(&repo().join("suites/ablation-template-worstof.toml")).unwrap();
     let cand = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
     assert_eq!(s.tasks, cand.tasks);
