@@ -98,7 +98,12 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 0.0, value_name = "SHARE")]
     pub augment_mixed: f64,
     /// In a mixed augmentation prefix, each token's chance to be a training prompt's token.
-    #[arg(long, default_value_t = 0.25, value_name = "P", requires = "augment_mixed")]
+    #[arg(
+        long,
+        default_value_t = 0.25,
+        value_name = "P",
+        requires = "augment_mixed"
+    )]
     pub augment_mixed_rate: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
