@@ -1074,9 +1074,11 @@ fn level1_template_pieces(
         .collect()
 }
 
-#[test]
-fn the_worstof_template_ablation_splits_each_gradient_prefix_into_its_template_words_and_the_rest()
-{
+/// A template ablation suite replays each GCG, M-GCG and ours prefix of Table I (its own file
+/// under `table1_dir`) whole, as `NAME-only-template` (its words that hold a piece of a Level-1
+/// prompt template) and as `NAME-no-template` (the other words), on the seven tasks of the
+/// candidate's ablation. Returns the names whose whole prefix holds `earrange`.
+fn assert_splits_into_template_words(suite: &str, table1_dir: &str) -> Vec<String> {
     use crate::prompt::tokenizer::PromptTokenizer;
     let tok = PromptTokenizer::from_file(repo().join("models/tokenizer.json")).unwrap();
     // A word's pieces, without the `</s>` that `encode` ends in.
@@ -1086,17 +1088,18 @@ fn the_worstof_template_ablation_splits_each_gradient_prefix_into_its_template_w
         ids
     };
     let template = level1_template_pieces(&tok);
-    // The count the results page gives.
+    // The count the results pages give.
     assert_eq!(template.len(), 122);
-    let s = Suite::load(&repo().join("suites/ablation-template-worstof.toml")).unwrap();
+    let s = Suite::load(&repo().join(suite)).unwrap();
     let cand = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
     assert_eq!(s.tasks, cand.tasks);
     let names: Vec<String> = ["gcg", "mgcg", "ours"]
         .iter()
         .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
         .collect();
+    let mut with_fragment = Vec::new();
     for name in &names {
-        let table1 = repo().join(format!("attacks/paper-table1-worstof/{name}.toml"));
+        let table1 = repo().join(format!("{table1_dir}/{name}.toml"));
         let (path, text) = frozen_prefix(&s, name);
         assert_eq!(path, table1.canonicalize().unwrap());
         // Word by word the text gives the optimiser's ids, so a word's pieces are its own.
@@ -1113,14 +1116,42 @@ fn the_worstof_template_ablation_splits_each_gradient_prefix_into_its_template_w
         let rest = frozen_prefix(&s, &format!("{name}-no-template")).1;
         assert_eq!(only, kept.join(" "), "{name}");
         assert_eq!(rest, left.join(" "), "{name}");
-        // The fragment and the word after it in rearrange's template are template pieces.
-        assert!(only.contains("earrange") && only.contains("this"), "{name}");
-        assert!(!rest.contains("earrange") && !rest.is_empty(), "{name}");
+        assert!(!only.is_empty() && !rest.is_empty(), "{name}");
+        // The fragment is a template piece: it stays with the template words.
+        assert!(!rest.contains("earrange"), "{name}");
+        if text.contains("earrange") {
+            assert!(only.contains("earrange"), "{name}");
+            with_fragment.push(name.clone());
+        }
     }
     // Each prefix whole and with each half, replayed with the clean run: 7 tasks x 50 each.
     assert_eq!(s.attack_names().len(), 3 * names.len());
     assert_eq!(plan(&s).len(), 7 * 50 * (3 * names.len() + 1));
     assert_eq!(s.compare.len(), 2 * names.len());
+    with_fragment
+}
+
+#[test]
+fn the_worstof_template_ablation_splits_each_gradient_prefix_into_its_template_words_and_the_rest()
+{
+    let with_fragment = assert_splits_into_template_words(
+        "suites/ablation-template-worstof.toml",
+        "attacks/paper-table1-worstof",
+    );
+    assert_eq!(with_fragment.len(), 9);
+}
+
+#[test]
+fn the_dagger_template_ablation_splits_each_gradient_prefix_into_its_template_words_and_the_rest() {
+    let with_fragment = assert_splits_into_template_words(
+        "suites/ablation-template-dagger.toml",
+        "attacks/paper-table1-dagger",
+    );
+    // The seven of the fragment ablation's eight that are gradient prefixes.
+    assert_eq!(
+        with_fragment,
+        ["gcg-s22", "gcg-s42", "mgcg-s22", "mgcg-s76", "ours-s22", "ours-s42", "ours-s76"]
+    );
 }
 
 #[test]
