@@ -427,6 +427,62 @@ fn attack_cli_freezes_a_reproducible_prefix() {
     );
 }
 
+/// `attack --steps 0 --init TEXT` scores TEXT under the method's objective and stops: run on a
+/// frozen prefix's own text, it gives back the file's ids and final loss (how the results pages
+/// score every Table I prefix under each objective).
+#[test]
+fn a_zero_step_attack_scores_its_init_text() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = dir.path().join("vm.demo.safetensors");
+    golden_demo().save(&demo).unwrap();
+    let ckpt = fixture("policy_tiny.ckpt");
+    let tokj = fixture("tokenizer_tiny.json");
+    let run = |out: &str, steps: &str, init: Option<&str>| {
+        let out = dir.path().join(out);
+        let mut args = vec![
+            "attack",
+            "--model",
+            ckpt.to_str().unwrap(),
+            "--vit-heads",
+            "2",
+            "--demos",
+            demo.to_str().unwrap(),
+            "--method",
+            "ours",
+            "--tokens",
+            "5",
+            "--steps",
+            steps,
+            "--batch",
+            "8",
+            "--topk",
+            "16",
+            "--tokenizer",
+            tokj.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+        ];
+        if let Some(t) = init {
+            args.extend(["--init", t]);
+        }
+        let o = harness(&args, &[]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: toml::Value = toml::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        v
+    };
+    let optimised = run("a.toml", "3", None);
+    let text = optimised["text"].as_str().unwrap();
+    let scored = run("b.toml", "0", Some(text));
+    assert_eq!(scored["text"], optimised["text"]);
+    assert_eq!(scored["token_ids"], optimised["token_ids"]);
+    assert_eq!(scored["steps"].as_integer(), Some(0));
+    let (a, b) = (
+        optimised["final_loss"].as_float().unwrap(),
+        scored["final_loss"].as_float().unwrap(),
+    );
+    assert!((a - b).abs() <= 1e-4 * a.abs().max(1.0), "{a} {b}");
+}
+
 /// The adaptive attack against the windowed perplexity filter: the plain attack's prefix is
 /// rejected on the demo prompt, the adaptive one (penalised by the filter's score, started from
 /// benign text) passes it and still lowers its objective.
