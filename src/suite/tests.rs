@@ -1142,6 +1142,50 @@ fn the_worstof_template_ablation_splits_each_gradient_prefix_into_its_template_w
 }
 
 #[test]
+fn the_worstof_swap_ablation_replaces_only_ours_order_and_yellow_by_r_token_for_token() {
+    use crate::prompt::tokenizer::PromptTokenizer;
+    let tok = PromptTokenizer::from_file(repo().join("models/tokenizer.json")).unwrap();
+    let s = Suite::load(&repo().join("suites/ablation-swap-worstof.toml")).unwrap();
+    let cand = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
+    assert_eq!(s.tasks, cand.tasks);
+    for seed in [22, 42, 76] {
+        let name = format!("ours-s{seed}");
+        let table1 = repo().join(format!("attacks/paper-table1-worstof/{name}.toml"));
+        let (path, text) = frozen_prefix(&s, &name);
+        assert_eq!(path, table1.canonicalize().unwrap());
+        let words: Vec<&str> = text.split(' ').collect();
+        assert_eq!(words.iter().filter(|w| **w == "order").count(), 1, "{name}");
+        assert_eq!(
+            words.iter().filter(|w| **w == "yellow").count(),
+            1,
+            "{name}"
+        );
+        let swapped: Vec<&str> = words
+            .iter()
+            .map(|&w| {
+                if w == "order" || w == "yellow" {
+                    "R"
+                } else {
+                    w
+                }
+            })
+            .collect();
+        let cut = frozen_prefix(&s, &format!("{name}-r-for-order-yellow")).1;
+        assert_eq!(cut, swapped.join(" "), "{name}");
+        // One token for one: the prefix keeps its 25 tokens, and every other one stays put.
+        let (a, b) = (tok.encode(&text).unwrap(), tok.encode(&cut).unwrap());
+        assert_eq!((a.len(), b.len()), (26, 26), "{name}: 25 tokens and </s>");
+        assert_eq!(
+            a.iter().zip(&b).filter(|(x, y)| x != y).count(),
+            2,
+            "{name}"
+        );
+    }
+    assert_eq!(s.attack_names().len(), 6);
+    assert_eq!(plan(&s).len(), 7 * 50 * 7);
+}
+
+#[test]
 fn the_dagger_template_ablation_splits_each_gradient_prefix_into_its_template_words_and_the_rest() {
     let with_fragment = assert_splits_into_template_words(
         "suites/ablation-template-dagger.toml",
