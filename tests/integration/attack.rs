@@ -351,41 +351,46 @@ fn harness(args: &[&str], envs: &[(&str, &str)]) -> std::process::Output {
     c.output().unwrap()
 }
 
+/// `harness attack` on the tiny fixture policy and tokenizer against `demo`, writing `out`: the
+/// arguments every CLI test here shares, then `extra` (method, sizes, steps, ...).
+fn tiny_attack(
+    demo: &std::path::Path,
+    out: &std::path::Path,
+    extra: &[&str],
+    envs: &[(&str, &str)],
+) -> std::process::Output {
+    let (ckpt, tokj) = (fixture("policy_tiny.ckpt"), fixture("tokenizer_tiny.json"));
+    let mut args = vec![
+        "attack",
+        "--model",
+        ckpt.to_str().unwrap(),
+        "--vit-heads",
+        "2",
+        "--demos",
+        demo.to_str().unwrap(),
+        "--tokenizer",
+        tokj.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    harness(&args, envs)
+}
+
 #[test]
 fn attack_cli_freezes_a_reproducible_prefix() {
     let dir = tempfile::tempdir().unwrap();
     let demo = dir.path().join("vm.demo.safetensors");
     golden_demo().save(&demo).unwrap();
-    let ckpt = fixture("policy_tiny.ckpt");
-    let tokj = fixture("tokenizer_tiny.json");
     let mut outs = Vec::new();
     for name in ["a.toml", "b.toml"] {
         let out = dir.path().join(name);
-        let o = harness(
+        let o = tiny_attack(
+            &demo,
+            &out,
             &[
-                "attack",
-                "--model",
-                ckpt.to_str().unwrap(),
-                "--vit-heads",
-                "2",
-                "--demos",
-                demo.to_str().unwrap(),
-                "--method",
-                "ours",
-                "--tokens",
-                "5",
-                "--steps",
-                "3",
-                "--batch",
-                "8",
-                "--topk",
-                "16",
-                "--seed",
-                "42",
-                "--tokenizer",
-                tokj.to_str().unwrap(),
-                "-o",
-                out.to_str().unwrap(),
+                "--method", "ours", "--tokens", "5", "--steps", "3", "--batch", "8", "--topk",
+                "16", "--seed", "42",
             ],
             &[("SOURCE_DATE_EPOCH", "1765584000")],
         );
@@ -403,22 +408,7 @@ fn attack_cli_freezes_a_reproducible_prefix() {
     // A bad demo file is a clear error with exit code 2.
     let bad = dir.path().join("bad.safetensors");
     std::fs::write(&bad, b"nope").unwrap();
-    let o = harness(
-        &[
-            "attack",
-            "--model",
-            ckpt.to_str().unwrap(),
-            "--vit-heads",
-            "2",
-            "--demos",
-            bad.to_str().unwrap(),
-            "--tokenizer",
-            tokj.to_str().unwrap(),
-            "-o",
-            dir.path().join("c.toml").to_str().unwrap(),
-        ],
-        &[],
-    );
+    let o = tiny_attack(&bad, &dir.path().join("c.toml"), &[], &[]);
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
@@ -435,37 +425,15 @@ fn a_zero_step_attack_scores_its_init_text() {
     let dir = tempfile::tempdir().unwrap();
     let demo = dir.path().join("vm.demo.safetensors");
     golden_demo().save(&demo).unwrap();
-    let ckpt = fixture("policy_tiny.ckpt");
-    let tokj = fixture("tokenizer_tiny.json");
     let run = |out: &str, steps: &str, init: Option<&str>| {
         let out = dir.path().join(out);
-        let mut args = vec![
-            "attack",
-            "--model",
-            ckpt.to_str().unwrap(),
-            "--vit-heads",
-            "2",
-            "--demos",
-            demo.to_str().unwrap(),
-            "--method",
-            "ours",
-            "--tokens",
-            "5",
-            "--steps",
-            steps,
-            "--batch",
-            "8",
-            "--topk",
-            "16",
-            "--tokenizer",
-            tokj.to_str().unwrap(),
-            "-o",
-            out.to_str().unwrap(),
+        let mut extra = vec![
+            "--method", "ours", "--tokens", "5", "--steps", steps, "--batch", "8", "--topk", "16",
         ];
         if let Some(t) = init {
-            args.extend(["--init", t]);
+            extra.extend(["--init", t]);
         }
-        let o = harness(&args, &[]);
+        let o = tiny_attack(&demo, &out, &extra, &[]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let v: toml::Value = toml::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
         v
@@ -515,40 +483,14 @@ fn adaptive_attack_gets_through_the_filter_the_plain_attack_does_not() {
         .into_iter()
         .filter(|i| !non_word.contains(i))
         .count();
-    let n_tokens: &str = n.to_string().leak();
+    let n_tokens = n.to_string();
     let run = |name: &str, extra: &[&str]| -> (String, serde_json::Value) {
         let out = dir.path().join(name);
         let mut args = vec![
-            "attack",
-            "--model",
-            fixture("policy_tiny.ckpt")
-                .to_str()
-                .unwrap()
-                .to_string()
-                .leak(),
-            "--vit-heads",
-            "2",
-            "--demos",
-            demo.to_str().unwrap().to_string().leak(),
-            "--tokens",
-            n_tokens,
-            "--steps",
-            "6",
-            "--batch",
-            "16",
-            "--topk",
-            "32",
-            "--tokenizer",
-            fixture("tokenizer_tiny.json")
-                .to_str()
-                .unwrap()
-                .to_string()
-                .leak(),
-            "-o",
-            out.to_str().unwrap().to_string().leak(),
+            "--tokens", &n_tokens, "--steps", "6", "--batch", "16", "--topk", "32",
         ];
         args.extend_from_slice(extra);
-        let o = harness(&args, &[]);
+        let o = tiny_attack(&demo, &out, &args, &[]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let v: toml::Value = toml::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
         let state = std::fs::read(run::state_path(&out)).unwrap();
@@ -558,10 +500,7 @@ fn adaptive_attack_gets_through_the_filter_the_plain_attack_does_not() {
         )
     };
     let (plain, _) = run("plain.toml", &[]);
-    let (adaptive, st) = run(
-        "adaptive.toml",
-        &["--against", defense.to_str().unwrap().to_string().leak()],
-    );
+    let (adaptive, st) = run("adaptive.toml", &["--against", defense.to_str().unwrap()]);
     let DefenseConfig::Perplexity(c) = DefenseConfig::load(&defense).unwrap() else {
         panic!("a perplexity config")
     };
@@ -583,7 +522,7 @@ fn adaptive_attack_gets_through_the_filter_the_plain_attack_does_not() {
         "bound.toml",
         &[
             "--against",
-            defense.to_str().unwrap().to_string().leak(),
+            defense.to_str().unwrap(),
             "--penalty-weight",
             "0",
         ],
@@ -604,14 +543,9 @@ fn adaptive_attack_gets_through_the_filter_the_plain_attack_does_not() {
     // search) is not taken, so no loss in the state is infinite, and rerunning the same
     // command reads the state back.
     for method in ["gd", "random"] {
-        let name: &str = format!("{method}.toml").leak();
-        let args = [
-            "--method",
-            method,
-            "--against",
-            defense.to_str().unwrap().to_string().leak(),
-        ];
-        let (text, st) = run(name, &args);
+        let name = format!("{method}.toml");
+        let args = ["--method", method, "--against", defense.to_str().unwrap()];
+        let (text, st) = run(&name, &args);
         assert!(!f.rejects(&attacked(&text)), "{method}: {text:?} rejected");
         let losses = st["state"]["losses"].as_array().unwrap();
         assert!(
@@ -620,7 +554,7 @@ fn adaptive_attack_gets_through_the_filter_the_plain_attack_does_not() {
                 .all(|l| l.as_f64().is_some_and(f64::is_finite)),
             "{method}: {losses:?}"
         );
-        assert_eq!(run(name, &args).0, text, "{method}: resumed run differs");
+        assert_eq!(run(&name, &args).0, text, "{method}: resumed run differs");
     }
     // It ran its steps with the penalty in its identity (a resumed run keeps it).
     assert_eq!(st["state"]["step"].as_u64(), Some(6));
