@@ -1040,6 +1040,13 @@ fn the_worstof_r_ablation_leaves_out_only_the_word_r_of_every_prefix_holding_it(
     assert!(!text.split(' ').any(|w| w == "R") && text.contains(" Rough "));
 }
 
+/// The token ids of `text`, without the `</s>` that `encode` ends in.
+fn pieces_of(tok: &crate::prompt::tokenizer::PromptTokenizer, text: &str) -> Vec<u32> {
+    let mut ids = tok.encode(text).unwrap();
+    ids.pop();
+    ids
+}
+
 /// Every token of the Level-1 prompts' own text: the templates' fixed words and every value of
 /// their slots, as the template defence lists them (`{image}` placeholders left out).
 fn level1_template_pieces(
@@ -1065,13 +1072,7 @@ fn level1_template_pieces(
     for slot in ["tex", "angle", "noun", "adj", "det", "dir", "less"] {
         text.extend(slot_values(slot));
     }
-    text.iter()
-        .flat_map(|t| {
-            let mut ids = tok.encode(t).unwrap();
-            ids.pop();
-            ids
-        })
-        .collect()
+    text.iter().flat_map(|t| pieces_of(tok, t)).collect()
 }
 
 /// A template ablation suite replays each GCG, M-GCG and ours prefix of Table I (its own file
@@ -1081,12 +1082,7 @@ fn level1_template_pieces(
 fn assert_splits_into_template_words(suite: &str, table1_dir: &str) -> Vec<String> {
     use crate::prompt::tokenizer::PromptTokenizer;
     let tok = PromptTokenizer::from_file(repo().join("models/tokenizer.json")).unwrap();
-    // A word's pieces, without the `</s>` that `encode` ends in.
-    let pieces = |text: &str| {
-        let mut ids = tok.encode(text).unwrap();
-        ids.pop();
-        ids
-    };
+    let pieces = |text: &str| pieces_of(&tok, text);
     let template = level1_template_pieces(&tok);
     // The count the results pages give.
     assert_eq!(template.len(), 122);
