@@ -322,6 +322,21 @@ mod tests {
         .unwrap()
     }
 
+    /// Of the prefixes of at least 4 tokens drawn over 200 steps of 16 samples (seed 1), the
+    /// share whose every token is `within`.
+    fn share_of_prefixes_within(a: &Augmenter, within: impl Fn(u32) -> bool) -> f64 {
+        let drawn: Vec<Vec<u32>> = (0..200)
+            .flat_map(|t| a.prefixes(1, t, 16))
+            .flatten()
+            .filter(|p| p.len() >= 4)
+            .collect();
+        drawn
+            .iter()
+            .filter(|p| p.iter().all(|&i| within(i)))
+            .count() as f64
+            / drawn.len() as f64
+    }
+
     #[test]
     fn prompt_words_come_from_the_training_prompts_and_leave_other_draws_alone() {
         let tok = fixture_tokenizer();
@@ -359,16 +374,7 @@ mod tests {
         }
         // Mixed: about a third of the prefixes are prompt words.
         let m = aug3(1.0, 0.3, 0.3);
-        let drawn: Vec<Vec<u32>> = (0..200)
-            .flat_map(|t| m.prefixes(1, t, 16))
-            .flatten()
-            .filter(|p| p.len() >= 4)
-            .collect();
-        let pw = drawn
-            .iter()
-            .filter(|p| p.iter().all(|&i| m.is_prompt_word(i)))
-            .count() as f64
-            / drawn.len() as f64;
+        let pw = share_of_prefixes_within(&m, |i| m.is_prompt_word(i));
         assert!((0.25..0.35).contains(&pw), "{pw}");
     }
 
@@ -414,16 +420,7 @@ mod tests {
             rate: 1.0,
         });
         let b = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap();
-        let drawn: Vec<Vec<u32>> = (0..200)
-            .flat_map(|t| b.prefixes(1, t, 16))
-            .flatten()
-            .filter(|p| p.len() >= 4)
-            .collect();
-        let pw = drawn
-            .iter()
-            .filter(|p| p.iter().all(|i| ids.contains(i)))
-            .count() as f64
-            / drawn.len() as f64;
+        let pw = share_of_prefixes_within(&b, |i| ids.contains(&i));
         assert!((0.35..0.45).contains(&pw), "{pw}");
         // Without the option, settings write no field; with it, they round-trip.
         assert!(!serde_json::to_string(&aug3(1.0, 0.3, 0.0).config)
