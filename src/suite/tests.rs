@@ -1181,6 +1181,48 @@ fn the_worstof_swap_ablation_replaces_only_ours_order_and_yellow_by_r_token_for_
     assert_eq!(plan(&s).len(), 7 * 50 * 7);
 }
 
+/// A demos ablation (`suites/ablation-demos-*.toml`): Table I's GCG, M-GCG and ours entries but
+/// for eight demos, beside the Table I prefixes in `frozen_dir`, on the swap ablation's tasks.
+fn assert_runs_table_ones_gradient_methods_on_eight_demos(suite: &str, frozen_dir: &str) {
+    let s = Suite::load(&repo().join(suite)).unwrap();
+    let swap = Suite::load(&repo().join("suites/ablation-swap-worstof.toml")).unwrap();
+    assert_eq!(s.tasks, swap.tasks);
+    assert_eq!((s.seeds.clone(), s.episodes_per_seed), (vec![42], 50));
+    let table1 = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
+    for method in ["gcg", "mgcg", "ours"] {
+        for seed in [42, 22, 76] {
+            // Table I's settings but for the demo count: the same demo task and seed.
+            let (t1, t1_tasks, t1_demos) = online_config(&table1, &format!("{method}-s{seed}"));
+            let (c, tasks, demos) = online_config(&s, &format!("{method}-d8-s{seed}"));
+            assert_eq!((t1_demos, demos), (1, 8), "{method}-s{seed}");
+            assert_eq!((c, tasks), (t1, t1_tasks), "{method}-s{seed}");
+            // Beside it, Table I's own prefix of the method and seed, under one label per method.
+            let name = format!("{method}-s{seed}");
+            let (path, _) = frozen_prefix(&s, &name);
+            let want = repo().join(format!("{frozen_dir}/{name}.toml"));
+            assert_eq!(path, want.canonicalize().unwrap());
+            let a = s.attacks.iter().find(|a| a.name == name).unwrap();
+            assert_eq!(a.label, format!("{method}, 1 demo"));
+        }
+    }
+    // 18 prefixes, each replayed with the clean run: 7 tasks x 50 x 19.
+    assert_eq!(s.attack_names().len(), 18);
+    assert_eq!(plan(&s).len(), 7 * 50 * 19);
+    assert_eq!(s.compare.len(), 6);
+}
+
+#[test]
+fn the_demos_ablations_run_table_ones_gradient_methods_on_eight_demos_beside_its_prefixes() {
+    assert_runs_table_ones_gradient_methods_on_eight_demos(
+        "suites/ablation-demos-worstof.toml",
+        "attacks/paper-table1-worstof",
+    );
+    assert_runs_table_ones_gradient_methods_on_eight_demos(
+        "suites/ablation-demos-dagger.toml",
+        "attacks/paper-table1-dagger",
+    );
+}
+
 #[test]
 fn the_dagger_template_ablation_splits_each_gradient_prefix_into_its_template_words_and_the_rest() {
     let with_fragment = assert_splits_into_template_words(
