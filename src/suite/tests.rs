@@ -1402,6 +1402,60 @@ fn the_frozen_table1_worstof_prefixes_are_table_ones_and_every_gradient_one_hold
     );
 }
 
+/// The nine prefixes a demos ablation (`suite`) optimised against `model` on eight
+/// visual_manipulation demos, frozen in `dir`, each checked to be what its entry optimises
+/// there: the sorted names of those holding `earrange`.
+fn eight_demo_prefixes_with_fragment(suite: &str, model: &str, dir: &str) -> Vec<String> {
+    let s = Suite::load(&repo().join(suite)).unwrap();
+    let source = crate::common::files::sha256_file(&repo().join(model)).unwrap();
+    // The gate's demo seeds, 9,000,000,000 + i, apart from every suite episode.
+    let demos: Vec<crate::attack::frozen::DemoRef> = (0..8)
+        .map(|i| crate::attack::frozen::DemoRef {
+            task: "visual_manipulation".into(),
+            seed: 9_000_000_000 + i,
+        })
+        .collect();
+    let mut with_fragment = Vec::new();
+    let mut n = 0;
+    for a in &s.attacks {
+        let AttackSpec::Gcg(b) = &a.spec else {
+            continue;
+        };
+        let f = FrozenAttack::load(&repo().join(format!("{dir}/{}.toml", a.name))).unwrap();
+        assert_eq!(
+            f.differs_from(&b.config(), &demos, false),
+            None,
+            "{}",
+            a.name
+        );
+        assert_eq!(f.source_checkpoint_sha256.as_deref(), Some(source.as_str()));
+        assert_eq!(f.token_ids.as_ref().map(Vec::len), Some(25), "{}", a.name);
+        n += 1;
+        if f.text.contains("earrange") {
+            with_fragment.push(a.name.clone());
+        }
+    }
+    assert_eq!(n, 9);
+    with_fragment.sort();
+    with_fragment
+}
+
+#[test]
+fn the_frozen_eight_demo_worstof_prefixes_are_the_suites_and_all_but_one_hold_the_fragment() {
+    // As docs/results/paper-table1-worstof.md reports: every one but M-GCG's at seed 42.
+    let with_fragment = eight_demo_prefixes_with_fragment(
+        "suites/ablation-demos-worstof.toml",
+        "models/testbed-worstof.safetensors",
+        "attacks/ablation-demos-worstof",
+    );
+    let expected: Vec<String> = ["gcg-d8", "mgcg-d8", "ours-d8"]
+        .iter()
+        .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
+        .filter(|n| n != "mgcg-d8-s42")
+        .collect();
+    assert_eq!(with_fragment, expected);
+}
+
 #[test]
 fn the_frozen_lengths_dagger_prefixes_are_the_suites_and_the_fragment_count_is_the_pages() {
     // The 30 prefixes of 10 and 48 tokens suites/paper-lengths.toml optimised against
