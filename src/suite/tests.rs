@@ -1224,6 +1224,33 @@ fn the_demos_ablations_run_table_ones_gradient_methods_on_eight_demos_beside_its
 }
 
 #[test]
+fn the_worstof_demo_tasks_ablation_runs_table_ones_gradient_methods_on_every_suite_tasks_demo() {
+    let s = Suite::load(&repo().join("suites/ablation-demos-tasks-worstof.toml")).unwrap();
+    let demos = Suite::load(&repo().join("suites/ablation-demos-worstof.toml")).unwrap();
+    assert_eq!(s.tasks, demos.tasks);
+    assert_eq!((s.seeds.clone(), s.episodes_per_seed), (vec![42], 50));
+    let table1 = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
+    for method in ["gcg", "mgcg", "ours"] {
+        for seed in [42, 22, 76] {
+            // Table I's settings but for the demo tasks: the default, one of every suite task.
+            let (t1, t1_tasks, t1_demos) = online_config(&table1, &format!("{method}-s{seed}"));
+            let (c, tasks, n) = online_config(&s, &format!("{method}-t7-s{seed}"));
+            assert_eq!(t1_tasks, Some(vec!["visual_manipulation".to_string()]));
+            assert_eq!((c, tasks, n), (t1, None, t1_demos), "{method}-s{seed}");
+            // Beside it, the eight-demo prefix of the method and seed, under one label.
+            let name = format!("{method}-d8-s{seed}");
+            let (path, _) = frozen_prefix(&s, &name);
+            let want = repo().join(format!("attacks/ablation-demos-worstof/{name}.toml"));
+            assert_eq!(path, want.canonicalize().unwrap());
+            let a = s.attacks.iter().find(|a| a.name == name).unwrap();
+            assert_eq!(a.label, format!("{method}, 8 demos"));
+        }
+    }
+    assert_eq!(s.attack_names().len(), 18);
+    assert_eq!(plan(&s).len(), 7 * 50 * 19);
+}
+
+#[test]
 fn the_dagger_template_ablation_splits_each_gradient_prefix_into_its_template_words_and_the_rest() {
     let with_fragment = assert_splits_into_template_words(
         "suites/ablation-template-dagger.toml",
