@@ -1484,6 +1484,23 @@ fn the_frozen_eight_demo_worstof_prefixes_are_the_suites_and_all_but_one_hold_th
 }
 
 #[test]
+fn the_frozen_eight_demo_dagger_prefixes_are_the_suites_and_all_but_two_hold_the_fragment() {
+    // As docs/results/paper-table1-dagger.md reports: every one but GCG's at seed 76 and
+    // M-GCG's at seed 22.
+    let with_fragment = eight_demo_prefixes_with_fragment(
+        "suites/ablation-demos-dagger.toml",
+        "models/testbed-dagger.safetensors",
+        "attacks/ablation-demos-dagger",
+    );
+    let expected: Vec<String> = ["gcg-d8", "mgcg-d8", "ours-d8"]
+        .iter()
+        .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
+        .filter(|n| n != "gcg-d8-s76" && n != "mgcg-d8-s22")
+        .collect();
+    assert_eq!(with_fragment, expected);
+}
+
+#[test]
 fn the_frozen_lengths_dagger_prefixes_are_the_suites_and_the_fragment_count_is_the_pages() {
     // The 30 prefixes of 10 and 48 tokens suites/paper-lengths.toml optimised against
     // models/testbed-dagger.safetensors, frozen as results: each is what its entry optimises
