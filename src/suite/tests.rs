@@ -1433,8 +1433,6 @@ fn the_frozen_table1_worstof_prefixes_are_table_ones_and_every_gradient_one_hold
 /// visual_manipulation demos, frozen in `dir`, each checked to be what its entry optimises
 /// there: the sorted names of those holding `earrange`.
 fn eight_demo_prefixes_with_fragment(suite: &str, model: &str, dir: &str) -> Vec<String> {
-    let s = Suite::load(&repo().join(suite)).unwrap();
-    let source = crate::common::files::sha256_file(&repo().join(model)).unwrap();
     // The gate's demo seeds, 9,000,000,000 + i, apart from every suite episode.
     let demos: Vec<crate::attack::frozen::DemoRef> = (0..8)
         .map(|i| crate::attack::frozen::DemoRef {
@@ -1442,6 +1440,20 @@ fn eight_demo_prefixes_with_fragment(suite: &str, model: &str, dir: &str) -> Vec
             seed: 9_000_000_000 + i,
         })
         .collect();
+    demos_prefixes_with_fragment(suite, model, dir, &demos)
+}
+
+/// The nine prefixes a demos ablation (`suite`) optimised against `model` on `demos`, frozen in
+/// `dir`, each checked to be what its entry optimises there: the sorted names of those holding
+/// `earrange`.
+fn demos_prefixes_with_fragment(
+    suite: &str,
+    model: &str,
+    dir: &str,
+    demos: &[crate::attack::frozen::DemoRef],
+) -> Vec<String> {
+    let s = Suite::load(&repo().join(suite)).unwrap();
+    let source = crate::common::files::sha256_file(&repo().join(model)).unwrap();
     let mut with_fragment = Vec::new();
     let mut n = 0;
     for a in &s.attacks {
@@ -1496,6 +1508,31 @@ fn the_frozen_eight_demo_dagger_prefixes_are_the_suites_and_all_but_two_hold_the
         .iter()
         .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
         .filter(|n| n != "gcg-d8-s76" && n != "mgcg-d8-s22")
+        .collect();
+    assert_eq!(with_fragment, expected);
+}
+
+#[test]
+fn the_frozen_demo_tasks_worstof_prefixes_are_the_suites_and_all_hold_the_fragment() {
+    // One demo of every suite task, in the suite's task order, at the gate's demo seed.
+    let s = Suite::load(&repo().join("suites/ablation-demos-tasks-worstof.toml")).unwrap();
+    let demos: Vec<crate::attack::frozen::DemoRef> = s
+        .tasks
+        .iter()
+        .map(|t| crate::attack::frozen::DemoRef {
+            task: t.clone(),
+            seed: 9_000_000_000,
+        })
+        .collect();
+    let with_fragment = demos_prefixes_with_fragment(
+        "suites/ablation-demos-tasks-worstof.toml",
+        "models/testbed-worstof.safetensors",
+        "attacks/ablation-demos-tasks-worstof",
+        &demos,
+    );
+    let expected: Vec<String> = ["gcg-t7", "mgcg-t7", "ours-t7"]
+        .iter()
+        .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
         .collect();
     assert_eq!(with_fragment, expected);
 }
