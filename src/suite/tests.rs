@@ -1462,7 +1462,7 @@ fn demos_prefixes_with_fragment(
         };
         let f = FrozenAttack::load(&repo().join(format!("{dir}/{}.toml", a.name))).unwrap();
         assert_eq!(
-            f.differs_from(&b.config(), &demos, false),
+            f.differs_from(&b.config(), demos, false),
             None,
             "{}",
             a.name
