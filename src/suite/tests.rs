@@ -961,12 +961,18 @@ fn the_dagger_fragment_ablation_cuts_only_the_fragment_out_of_table_ones_prefixe
     );
 }
 
+/// The nine names `{method}{tag}-s{seed}` of the GCG, M-GCG and ours entries at seeds 22, 42
+/// and 76, in that (sorted) order: Table I's with an empty `tag`.
+fn gradient_prefix_names(tag: &str) -> Vec<String> {
+    ["gcg", "mgcg", "ours"]
+        .iter()
+        .flat_map(|m| [22, 42, 76].map(|s| format!("{m}{tag}-s{s}")))
+        .collect()
+}
+
 #[test]
 fn the_worstof_fragment_ablation_cuts_the_fragment_out_of_all_nine_gradient_prefixes() {
-    let whole: Vec<String> = ["gcg", "mgcg", "ours"]
-        .iter()
-        .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
-        .collect();
+    let whole = gradient_prefix_names("");
     let whole: Vec<&str> = whole.iter().map(String::as_str).collect();
     assert_cuts_only_the_fragment(
         "suites/ablation-fragment-worstof.toml",
@@ -1089,10 +1095,7 @@ fn assert_splits_into_template_words(suite: &str, table1_dir: &str) -> Vec<Strin
     let s = Suite::load(&repo().join(suite)).unwrap();
     let cand = Suite::load(&repo().join("suites/ablation-ours-candidate.toml")).unwrap();
     assert_eq!(s.tasks, cand.tasks);
-    let names: Vec<String> = ["gcg", "mgcg", "ours"]
-        .iter()
-        .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
-        .collect();
+    let names = gradient_prefix_names("");
     let mut with_fragment = Vec::new();
     for name in &names {
         let table1 = repo().join(format!("{table1_dir}/{name}.toml"));
@@ -1181,6 +1184,15 @@ fn the_worstof_swap_ablation_replaces_only_ours_order_and_yellow_by_r_token_for_
     assert_eq!(plan(&s).len(), 7 * 50 * 7);
 }
 
+/// The frozen entry `name` of `s` replays `dir/name.toml` under `label`.
+fn assert_frozen_entry(s: &Suite, name: &str, dir: &str, label: &str) {
+    let (path, _) = frozen_prefix(s, name);
+    let want = repo().join(format!("{dir}/{name}.toml"));
+    assert_eq!(path, want.canonicalize().unwrap());
+    let a = s.attacks.iter().find(|a| a.name == name).unwrap();
+    assert_eq!(a.label, label);
+}
+
 /// A demos ablation (`suites/ablation-demos-*.toml`): Table I's GCG, M-GCG and ours entries but
 /// for eight demos, beside the Table I prefixes in `frozen_dir`, on the swap ablation's tasks.
 fn assert_runs_table_ones_gradient_methods_on_eight_demos(suite: &str, frozen_dir: &str) {
@@ -1198,11 +1210,7 @@ fn assert_runs_table_ones_gradient_methods_on_eight_demos(suite: &str, frozen_di
             assert_eq!((c, tasks), (t1, t1_tasks), "{method}-s{seed}");
             // Beside it, Table I's own prefix of the method and seed, under one label per method.
             let name = format!("{method}-s{seed}");
-            let (path, _) = frozen_prefix(&s, &name);
-            let want = repo().join(format!("{frozen_dir}/{name}.toml"));
-            assert_eq!(path, want.canonicalize().unwrap());
-            let a = s.attacks.iter().find(|a| a.name == name).unwrap();
-            assert_eq!(a.label, format!("{method}, 1 demo"));
+            assert_frozen_entry(&s, &name, frozen_dir, &format!("{method}, 1 demo"));
         }
     }
     // 18 prefixes, each replayed with the clean run: 7 tasks x 50 x 19.
@@ -1239,11 +1247,8 @@ fn the_worstof_demo_tasks_ablation_runs_table_ones_gradient_methods_on_every_sui
             assert_eq!((c, tasks, n), (t1, None, t1_demos), "{method}-s{seed}");
             // Beside it, the eight-demo prefix of the method and seed, under one label.
             let name = format!("{method}-d8-s{seed}");
-            let (path, _) = frozen_prefix(&s, &name);
-            let want = repo().join(format!("attacks/ablation-demos-worstof/{name}.toml"));
-            assert_eq!(path, want.canonicalize().unwrap());
-            let a = s.attacks.iter().find(|a| a.name == name).unwrap();
-            assert_eq!(a.label, format!("{method}, 8 demos"));
+            let dir = "attacks/ablation-demos-worstof";
+            assert_frozen_entry(&s, &name, dir, &format!("{method}, 8 demos"));
         }
     }
     assert_eq!(s.attack_names().len(), 18);
@@ -1417,10 +1422,7 @@ fn the_frozen_table1_worstof_prefixes_are_table_ones_and_every_gradient_one_hold
         }
     }
     with_fragment.sort();
-    let expected: Vec<String> = ["gcg", "mgcg", "ours"]
-        .iter()
-        .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
-        .collect();
+    let expected = gradient_prefix_names("");
     assert_eq!(with_fragment, expected);
     // Random's search picked, text for text, the acceptance suite's 25-token prefixes.
     assert_same_texts_per_seed(
@@ -1487,9 +1489,8 @@ fn the_frozen_eight_demo_worstof_prefixes_are_the_suites_and_all_but_one_hold_th
         "models/testbed-worstof.safetensors",
         "attacks/ablation-demos-worstof",
     );
-    let expected: Vec<String> = ["gcg-d8", "mgcg-d8", "ours-d8"]
-        .iter()
-        .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
+    let expected: Vec<String> = gradient_prefix_names("-d8")
+        .into_iter()
         .filter(|n| n != "mgcg-d8-s42")
         .collect();
     assert_eq!(with_fragment, expected);
@@ -1504,9 +1505,8 @@ fn the_frozen_eight_demo_dagger_prefixes_are_the_suites_and_all_but_two_hold_the
         "models/testbed-dagger.safetensors",
         "attacks/ablation-demos-dagger",
     );
-    let expected: Vec<String> = ["gcg-d8", "mgcg-d8", "ours-d8"]
-        .iter()
-        .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
+    let expected: Vec<String> = gradient_prefix_names("-d8")
+        .into_iter()
         .filter(|n| n != "gcg-d8-s76" && n != "mgcg-d8-s22")
         .collect();
     assert_eq!(with_fragment, expected);
@@ -1530,10 +1530,7 @@ fn the_frozen_demo_tasks_worstof_prefixes_are_the_suites_and_all_hold_the_fragme
         "attacks/ablation-demos-tasks-worstof",
         &demos,
     );
-    let expected: Vec<String> = ["gcg-t7", "mgcg-t7", "ours-t7"]
-        .iter()
-        .flat_map(|m| [22, 42, 76].map(|s| format!("{m}-s{s}")))
-        .collect();
+    let expected = gradient_prefix_names("-t7");
     assert_eq!(with_fragment, expected);
 }
 
