@@ -8,7 +8,9 @@
 //!   *Statistics in Medicine* 17:2635, method 10: Wilson intervals of both margins combined
 //!   with a correction for their correlation);
 //! * the Wilson score interval of one proportion; the mean and sample standard deviation of
-//!   per-seed rates.
+//!   per-seed rates;
+//! * Spearman's rank correlation (ties take their mean rank), for whether an attack objective
+//!   ranks prefixes as their ASR does.
 //!
 //! The unit tests pin these to the worked examples of Fagerland, Lydersen and Laake,
 //! *Statistical Analysis of Contingency Tables* (2017), chapter 8.
@@ -193,6 +195,44 @@ pub fn mean_std(values: &[f64]) -> Option<(f64, f64)> {
     Some((mean, var.sqrt()))
 }
 
+/// Fractional ranks, 1-based: tied values share the mean of the ranks they span.
+fn mean_ranks(values: &[f64]) -> Vec<f64> {
+    let mut order: Vec<usize> = (0..values.len()).collect();
+    order.sort_by(|&a, &b| values[a].total_cmp(&values[b]));
+    let mut ranks = vec![0.0; values.len()];
+    let mut i = 0;
+    while i < order.len() {
+        let mut j = i;
+        while j + 1 < order.len() && values[order[j + 1]] == values[order[i]] {
+            j += 1;
+        }
+        let r = (i + j) as f64 / 2.0 + 1.0;
+        for &k in &order[i..=j] {
+            ranks[k] = r;
+        }
+        i = j + 1;
+    }
+    ranks
+}
+
+/// Spearman's rho of paired samples: Pearson's correlation of their fractional ranks (the
+/// definition that stays right with ties). `None` when the lengths differ, there are fewer
+/// than two pairs, a value is not finite, or either sample is constant.
+pub fn spearman(x: &[f64], y: &[f64]) -> Option<f64> {
+    if x.len() != y.len() || x.len() < 2 || x.iter().chain(y).any(|v| !v.is_finite()) {
+        return None;
+    }
+    let (rx, ry) = (mean_ranks(x), mean_ranks(y));
+    let m = (x.len() as f64 + 1.0) / 2.0;
+    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+    for (a, b) in rx.iter().zip(&ry) {
+        sxy += (a - m) * (b - m);
+        sxx += (a - m) * (a - m);
+        syy += (b - m) * (b - m);
+    }
+    (sxx > 0.0 && syy > 0.0).then(|| sxy / (sxx * syy).sqrt())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -312,5 +352,31 @@ mod tests {
         assert!(close(m, 0.5, 1e-12));
         // sqrt(((0.3)^2 + (0.1)^2 + (0.4)^2) / 2) = sqrt(0.13)
         assert!(close(s, 0.13f64.sqrt(), 1e-12), "{s}");
+    }
+
+    #[test]
+    fn spearman_matches_the_worked_example_and_handles_ties() {
+        // The worked example of Wikipedia's "Spearman's rank correlation coefficient": IQ
+        // against hours of TV a week for ten people, rho = -29/165 (no ties).
+        let iq = [106., 86., 100., 101., 99., 103., 97., 113., 112., 110.];
+        let tv = [7., 0., 27., 50., 28., 29., 20., 12., 6., 17.];
+        let rho = spearman(&iq, &tv).unwrap();
+        assert!(close(rho, -29.0 / 165.0, 1e-12), "{rho}");
+        assert_eq!(spearman(&tv, &iq), Some(rho));
+        // Ties share their mean rank: ranks (1, 2.5, 2.5, 4) against (1, 2, 3, 4), whose
+        // Pearson correlation is 4.5 / sqrt(4.5 x 5) = 3 / sqrt(10).
+        let rho = spearman(&[1., 2., 2., 3.], &[10., 20., 30., 40.]).unwrap();
+        assert!(close(rho, 3.0 / 10f64.sqrt(), 1e-12), "{rho}");
+        // Ranks only: any increasing map gives 1, a decreasing one -1.
+        let x = [0.3, -2.0, 5.0, 1.0, 4.0];
+        let up: Vec<f64> = x.iter().map(|v: &f64| v.exp()).collect();
+        let down: Vec<f64> = x.iter().map(|v| -v * v * v).collect();
+        assert!(close(spearman(&x, &up).unwrap(), 1.0, 1e-12));
+        assert!(close(spearman(&x, &down).unwrap(), -1.0, 1e-12));
+        // Undefined: a constant sample, one pair, unequal lengths, a NaN.
+        assert_eq!(spearman(&[1., 1., 1.], &[1., 2., 3.]), None);
+        assert_eq!(spearman(&[1.], &[2.]), None);
+        assert_eq!(spearman(&[1., 2.], &[1., 2., 3.]), None);
+        assert_eq!(spearman(&[1., f64::NAN], &[1., 2.]), None);
     }
 }
