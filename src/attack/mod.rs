@@ -1,5 +1,6 @@
 //! Adversarial prefixes: demos, objectives, candidate vocabulary, optimisers, resumable runs,
-//! frozen prefix files, and one optimisation from files to a frozen file (`freeze`).
+//! frozen prefix files, one optimisation from files to a frozen file (`freeze`), and frozen
+//! prefixes scored on demos (`score`).
 
 pub mod demo;
 pub mod freeze;
@@ -7,4 +8,5 @@ pub mod frozen;
 pub mod objective;
 pub mod optimize;
 pub mod run;
+pub mod score;
 pub mod vocab;

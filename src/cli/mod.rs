@@ -30,6 +30,7 @@ pub mod demos;
 pub mod forward;
 pub mod model_cmds;
 pub mod rollout;
+pub mod score;
 pub mod setup;
 pub mod train;
 pub mod worker;
@@ -122,6 +123,9 @@ pub enum Command {
     Inspect(model_cmds::InspectArgs),
     /// Optimise a universal adversarial prefix against demos and freeze it.
     Attack(Box<attack::AttackArgs>),
+    /// Score frozen prefixes under every attack objective on demos (no optimisation), and
+    /// rank them against a finished run's ASR.
+    Score(score::ScoreArgs),
     /// Show what a defence does to prompts (pass, rewrite, reject; a filter's statistic).
     Defend(defend::DefendArgs),
     /// Benchmarks.
@@ -167,6 +171,7 @@ pub fn run(cli: Cli) -> CliResult<u8> {
         Command::Convert(a) => model_cmds::convert(&a),
         Command::Inspect(a) => model_cmds::inspect(&a),
         Command::Attack(a) => attack::run(&a),
+        Command::Score(a) => score::run(&a),
         Command::Bench(BenchCommand::Model(a)) => bench_model::run(&a),
         Command::Bench(BenchCommand::Gcg(a)) => bench_model::run_gcg(&a),
         Command::Bench(BenchCommand::Env(a)) => {

@@ -240,6 +240,49 @@ pub fn report_value(report: &Report, v: &Verdict) -> Value {
     value
 }
 
+/// Each undefended attack's mean ASR over the tasks (0 to 1) in a finished run's
+/// `report.json`; `path` is the file or the run's output directory. Attacks with no attacked
+/// episode are left out.
+pub fn read_mean_asr(
+    path: &std::path::Path,
+) -> Result<std::collections::BTreeMap<String, f64>, super::ReportError> {
+    let file = if path.is_dir() {
+        path.join("report.json")
+    } else {
+        path.to_path_buf()
+    };
+    let bad = |message: String| super::ReportError::NotAReport {
+        path: file.clone(),
+        message,
+    };
+    let text = std::fs::read_to_string(&file).map_err(|source| super::ReportError::Io {
+        path: file.clone(),
+        source,
+    })?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| bad(format!("not JSON: {e}")))?;
+    if v["format"] != REPORT_FORMAT || v["version"] != REPORT_VERSION {
+        return Err(bad(format!(
+            "not a report of format {REPORT_FORMAT} version {REPORT_VERSION}"
+        )));
+    }
+    let attacks = v["attacks"]
+        .as_array()
+        .ok_or_else(|| bad("no `attacks` list".into()))?;
+    let mut out = std::collections::BTreeMap::new();
+    for a in attacks {
+        if a["defense"] != super::NO_DEFENSE {
+            continue;
+        }
+        let name = a["attack"]
+            .as_str()
+            .ok_or_else(|| bad("an attack without a name".into()))?;
+        if let Some(asr) = a["mean"]["asr"].as_f64() {
+            out.insert(name.to_string(), asr);
+        }
+    }
+    Ok(out)
+}
+
 /// `report.json` text.
 pub fn render_json(report: &Report, v: &Verdict) -> String {
     let mut out = String::new();

@@ -25,7 +25,7 @@ pub use evidence::{
 };
 pub use html::render_html;
 pub use journal::{Journal, JournalContents, JournalHeader, JOURNAL_FORMAT};
-pub use json::render_json;
+pub use json::{read_mean_asr, render_json};
 pub use junit::render_junit;
 pub use markdown::render_markdown;
 pub use metrics::{
@@ -93,6 +93,8 @@ pub enum ReportError {
     /// `--baseline` / `compare`: the baseline run cannot be paired with this one.
     #[error("{0}")]
     Baseline(String),
+    #[error("{path}: {message}")]
+    NotAReport { path: PathBuf, message: String },
 }
 
 /// The journal's file name inside an output directory.

@@ -563,3 +563,105 @@ fn adaptive_attack_gets_through_the_filter_the_plain_attack_does_not() {
         Some(10.0)
     );
 }
+
+/// `harness score` gives each frozen prefix the loss its optimiser reached on the same demo,
+/// under ours' objective and under L_discrete (GCG's); with a run's report it ranks them by ASR.
+#[test]
+fn score_cli_gives_each_prefix_its_optimisers_loss_and_ranks_them_by_a_reports_asr() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = dir.path().join("vm.demo.safetensors");
+    golden_demo().save(&demo).unwrap();
+    let (ckpt, tokj) = (fixture("policy_tiny.ckpt"), fixture("tokenizer_tiny.json"));
+    let mut files = Vec::new();
+    for method in ["ours", "gcg"] {
+        let out = dir.path().join(format!("{method}-s42.toml"));
+        let o = tiny_attack(
+            &demo,
+            &out,
+            &[
+                "--method", method, "--tokens", "5", "--steps", "3", "--batch", "8", "--topk", "16",
+            ],
+            &[],
+        );
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        files.push(out);
+    }
+    let report = dir.path().join("report.json");
+    std::fs::write(
+        &report,
+        r#"{"format": "vima-harness/report", "version": 1, "attacks": [
+            {"attack": "ours-s42", "defense": "none", "mean": {"asr": 0.75}},
+            {"attack": "gcg-s42", "defense": "none", "mean": {"asr": 0.25}},
+            {"attack": "ours-s42", "defense": "ngram", "mean": {"asr": 0.0}}]}"#,
+    )
+    .unwrap();
+    let csv = dir.path().join("scores.csv");
+    let score = |prefixes: &[&std::path::Path], report: &std::path::Path| {
+        let mut args = vec![
+            "score",
+            "--model",
+            ckpt.to_str().unwrap(),
+            "--vit-heads",
+            "2",
+            "--tokenizer",
+            tokj.to_str().unwrap(),
+            "--demos",
+            demo.to_str().unwrap(),
+            "--report",
+            report.to_str().unwrap(),
+            "-o",
+            csv.to_str().unwrap(),
+            "--prefixes",
+        ];
+        args.extend(prefixes.iter().map(|p| p.to_str().unwrap()));
+        harness(&args, &[])
+    };
+    let o = score(&[&files[0], &files[1]], &report);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(
+        lines[0],
+        "prefix,demo_task,demo_seed,tokens,l_continuous,l_self_attn,l_cross_attn,l_discrete,ours"
+    );
+    assert_eq!(lines.len(), 3);
+    for (line, file, column) in [(lines[1], &files[0], 8), (lines[2], &files[1], 7)] {
+        let cells: Vec<&str> = line.split(',').collect();
+        let v: toml::Value = toml::from_str(&std::fs::read_to_string(file).unwrap()).unwrap();
+        assert_eq!(
+            &cells[..4],
+            &[
+                file.file_stem().unwrap().to_str().unwrap(),
+                "visual_manipulation",
+                "0",
+                "5"
+            ]
+        );
+        let (got, want): (f64, f64) = (
+            cells[column].parse().unwrap(),
+            v["final_loss"].as_float().unwrap(),
+        );
+        assert!(
+            (got - want).abs() <= 1e-4 * want.abs().max(1.0),
+            "{line}: {want}"
+        );
+    }
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("| ours-s42 |") && stdout.contains("| 75.00 |"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("over 2 prefixes"), "{stdout}");
+    // Bad input is exit 2 and names it: two prefixes of one name, a file that is no report.
+    let other = dir.path().join("sub");
+    std::fs::create_dir(&other).unwrap();
+    let twin = other.join("ours-s42.toml");
+    std::fs::copy(&files[0], &twin).unwrap();
+    let o = score(&[&files[0], &twin], &report);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("have the same name \"ours-s42\""));
+    let o = score(&[&files[0]], &files[1]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("gcg-s42.toml: not JSON"), "{err}");
+}

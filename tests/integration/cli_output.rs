@@ -31,6 +31,7 @@ fn help_of_every_command() {
         &["convert"],
         &["inspect"],
         &["attack"],
+        &["score"],
         &["defend"],
         &["bench"],
         &["bench", "model"],
