@@ -1727,3 +1727,32 @@ fn the_worst_of_four_testbeds_random_prefixes_are_the_suites_and_one_keeps_the_f
     );
     assert_eq!(with_fragment, ["random-t48-s76"]);
 }
+
+#[test]
+fn the_full_scale_demos_suites_replay_the_eight_demo_prefixes_on_table_ones_episodes() {
+    let table1 = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
+    for v in ["worstof", "dagger"] {
+        let s = Suite::load(&repo().join(format!("suites/paper-table1-demos8-{v}.toml"))).unwrap();
+        // Table I's episodes: every Level-1 task, 150 per task, the same env seeds.
+        assert_eq!(s.tasks, table1.tasks, "{v}");
+        assert_eq!(
+            (s.seeds.clone(), s.episodes_per_seed),
+            (table1.seeds.clone(), table1.episodes_per_seed),
+            "{v}"
+        );
+        assert_eq!(s.tasks.len(), 13);
+        // The demos ablation's nine prefixes, then Table I's three ours prefixes.
+        for name in gradient_prefix_names("-d8") {
+            let method = name.split('-').next().unwrap();
+            let dir = format!("attacks/ablation-demos-{v}");
+            assert_frozen_entry(&s, &name, &dir, &format!("{method}, 8 demos"));
+        }
+        for seed in [22, 42, 76] {
+            let dir = format!("attacks/paper-table1-{v}");
+            assert_frozen_entry(&s, &format!("ours-s{seed}"), &dir, "ours, 1 demo");
+        }
+        assert_eq!(s.attack_names().len(), 12);
+        assert_eq!(plan(&s).len(), 13 * 150 * 13);
+        assert_eq!(s.compare.len(), 4);
+    }
+}
