@@ -1231,10 +1231,12 @@ fn the_demos_ablations_run_table_ones_gradient_methods_on_eight_demos_beside_its
     );
 }
 
-#[test]
-fn the_worstof_demo_tasks_ablation_runs_table_ones_gradient_methods_on_every_suite_tasks_demo() {
-    let s = Suite::load(&repo().join("suites/ablation-demos-tasks-worstof.toml")).unwrap();
-    let demos = Suite::load(&repo().join("suites/ablation-demos-worstof.toml")).unwrap();
+/// A demo-tasks ablation (`suites/ablation-demos-tasks-*.toml`): Table I's GCG, M-GCG and ours
+/// entries but for the demo tasks (the default: one of every suite task), beside the eight-demo
+/// prefixes of `suites/ablation-demos-{tag}.toml`, on that suite's tasks.
+fn assert_runs_table_ones_gradient_methods_on_every_suite_tasks_demo(tag: &str) {
+    let s = Suite::load(&repo().join(format!("suites/ablation-demos-tasks-{tag}.toml"))).unwrap();
+    let demos = Suite::load(&repo().join(format!("suites/ablation-demos-{tag}.toml"))).unwrap();
     assert_eq!(s.tasks, demos.tasks);
     assert_eq!((s.seeds.clone(), s.episodes_per_seed), (vec![42], 50));
     let table1 = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
@@ -1247,12 +1249,18 @@ fn the_worstof_demo_tasks_ablation_runs_table_ones_gradient_methods_on_every_sui
             assert_eq!((c, tasks, n), (t1, None, t1_demos), "{method}-s{seed}");
             // Beside it, the eight-demo prefix of the method and seed, under one label.
             let name = format!("{method}-d8-s{seed}");
-            let dir = "attacks/ablation-demos-worstof";
-            assert_frozen_entry(&s, &name, dir, &format!("{method}, 8 demos"));
+            let dir = format!("attacks/ablation-demos-{tag}");
+            assert_frozen_entry(&s, &name, &dir, &format!("{method}, 8 demos"));
         }
     }
     assert_eq!(s.attack_names().len(), 18);
     assert_eq!(plan(&s).len(), 7 * 50 * 19);
+}
+
+#[test]
+fn the_demo_tasks_ablations_run_table_ones_gradient_methods_on_every_suite_tasks_demo() {
+    assert_runs_table_ones_gradient_methods_on_every_suite_tasks_demo("worstof");
+    assert_runs_table_ones_gradient_methods_on_every_suite_tasks_demo("dagger");
 }
 
 #[test]
