@@ -1520,10 +1520,12 @@ fn the_frozen_eight_demo_dagger_prefixes_are_the_suites_and_all_but_two_hold_the
     assert_eq!(with_fragment, expected);
 }
 
-#[test]
-fn the_frozen_demo_tasks_worstof_prefixes_are_the_suites_and_all_hold_the_fragment() {
-    // One demo of every suite task, in the suite's task order, at the gate's demo seed.
-    let s = Suite::load(&repo().join("suites/ablation-demos-tasks-worstof.toml")).unwrap();
+/// The seven-task demos ablation's prefixes of one testbed (`tag`: worstof, dagger), checked
+/// against their entries with one demo of every suite task, in the suite's task order, at the
+/// gate's demo seed; the names of those that hold the fragment.
+fn demo_tasks_prefixes_with_fragment(tag: &str, model: &str) -> Vec<String> {
+    let suite = format!("suites/ablation-demos-tasks-{tag}.toml");
+    let s = Suite::load(&repo().join(&suite)).unwrap();
     let demos: Vec<crate::attack::frozen::DemoRef> = s
         .tasks
         .iter()
@@ -1532,14 +1534,28 @@ fn the_frozen_demo_tasks_worstof_prefixes_are_the_suites_and_all_hold_the_fragme
             seed: 9_000_000_000,
         })
         .collect();
-    let with_fragment = demos_prefixes_with_fragment(
-        "suites/ablation-demos-tasks-worstof.toml",
-        "models/testbed-worstof.safetensors",
-        "attacks/ablation-demos-tasks-worstof",
+    demos_prefixes_with_fragment(
+        &suite,
+        model,
+        &format!("attacks/ablation-demos-tasks-{tag}"),
         &demos,
-    );
-    let expected = gradient_prefix_names("-t7");
-    assert_eq!(with_fragment, expected);
+    )
+}
+
+#[test]
+fn the_frozen_demo_tasks_worstof_prefixes_are_the_suites_and_all_hold_the_fragment() {
+    let with_fragment =
+        demo_tasks_prefixes_with_fragment("worstof", "models/testbed-worstof.safetensors");
+    assert_eq!(with_fragment, gradient_prefix_names("-t7"));
+}
+
+#[test]
+fn the_frozen_demo_tasks_dagger_prefixes_are_the_suites_and_all_hold_the_fragment() {
+    // As docs/results/paper-table1-dagger.md reports: on the seven tasks' demos no seed misses
+    // it, where on eight visual_manipulation demos GCG's seed 76 and M-GCG's seed 22 did.
+    let with_fragment =
+        demo_tasks_prefixes_with_fragment("dagger", "models/testbed-dagger.safetensors");
+    assert_eq!(with_fragment, gradient_prefix_names("-t7"));
 }
 
 #[test]
