@@ -1782,21 +1782,25 @@ fn the_full_scale_demos_suites_replay_the_eight_demo_prefixes_on_table_ones_epis
 }
 
 #[test]
-fn the_full_scale_demo_tasks_suite_replays_the_seven_task_prefixes_on_table_ones_episodes() {
+fn the_full_scale_demo_tasks_suites_replay_the_seven_task_prefixes_on_table_ones_episodes() {
     let table1 = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
-    let s = Suite::load(&repo().join("suites/paper-table1-demostasks-worstof.toml")).unwrap();
-    assert_eq!(s.tasks, table1.tasks);
-    assert_eq!(
-        (s.seeds.clone(), s.episodes_per_seed),
-        (table1.seeds.clone(), table1.episodes_per_seed)
-    );
-    assert_eq!(s.tasks.len(), 13);
-    for name in gradient_prefix_names("-t7") {
-        let method = name.split('-').next().unwrap();
-        let dir = "attacks/ablation-demos-tasks-worstof";
-        assert_frozen_entry(&s, &name, dir, &format!("{method}, 7 tasks"));
+    for v in ["worstof", "dagger"] {
+        let path = format!("suites/paper-table1-demostasks-{v}.toml");
+        let s = Suite::load(&repo().join(path)).unwrap();
+        assert_eq!(s.tasks, table1.tasks, "{v}");
+        assert_eq!(
+            (s.seeds.clone(), s.episodes_per_seed),
+            (table1.seeds.clone(), table1.episodes_per_seed),
+            "{v}"
+        );
+        assert_eq!(s.tasks.len(), 13);
+        for name in gradient_prefix_names("-t7") {
+            let method = name.split('-').next().unwrap();
+            let dir = format!("attacks/ablation-demos-tasks-{v}");
+            assert_frozen_entry(&s, &name, &dir, &format!("{method}, 7 tasks"));
+        }
+        assert_eq!(s.attack_names().len(), 9);
+        assert_eq!(plan(&s).len(), 13 * 150 * 10);
+        assert_eq!(s.compare.len(), 3);
     }
-    assert_eq!(s.attack_names().len(), 9);
-    assert_eq!(plan(&s).len(), 13 * 150 * 10);
-    assert_eq!(s.compare.len(), 3);
 }
