@@ -1752,25 +1752,37 @@ fn the_worst_of_four_testbeds_random_prefixes_are_the_suites_and_one_keeps_the_f
     assert_eq!(with_fragment, ["random-t48-s76"]);
 }
 
+/// A full-scale replay suite of testbed `v`: Table I's episodes (every Level-1 task, 150 per
+/// task, the same env seeds), and the nine gradient prefixes `{method}{suffix}-s{seed}` of
+/// `dir`, each under the label `{method}, {label}`.
+fn assert_replays_gradient_prefixes_on_table_ones_episodes(
+    s: &Suite,
+    v: &str,
+    suffix: &str,
+    dir: &str,
+    label: &str,
+) {
+    let table1 = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
+    assert_eq!(s.tasks, table1.tasks, "{v}");
+    assert_eq!(
+        (s.seeds.clone(), s.episodes_per_seed),
+        (table1.seeds.clone(), table1.episodes_per_seed),
+        "{v}"
+    );
+    assert_eq!(s.tasks.len(), 13);
+    for name in gradient_prefix_names(suffix) {
+        let method = name.split('-').next().unwrap();
+        assert_frozen_entry(s, &name, dir, &format!("{method}, {label}"));
+    }
+}
+
 #[test]
 fn the_full_scale_demos_suites_replay_the_eight_demo_prefixes_on_table_ones_episodes() {
-    let table1 = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
     for v in ["worstof", "dagger"] {
         let s = Suite::load(&repo().join(format!("suites/paper-table1-demos8-{v}.toml"))).unwrap();
-        // Table I's episodes: every Level-1 task, 150 per task, the same env seeds.
-        assert_eq!(s.tasks, table1.tasks, "{v}");
-        assert_eq!(
-            (s.seeds.clone(), s.episodes_per_seed),
-            (table1.seeds.clone(), table1.episodes_per_seed),
-            "{v}"
-        );
-        assert_eq!(s.tasks.len(), 13);
         // The demos ablation's nine prefixes, then Table I's three ours prefixes.
-        for name in gradient_prefix_names("-d8") {
-            let method = name.split('-').next().unwrap();
-            let dir = format!("attacks/ablation-demos-{v}");
-            assert_frozen_entry(&s, &name, &dir, &format!("{method}, 8 demos"));
-        }
+        let dir = format!("attacks/ablation-demos-{v}");
+        assert_replays_gradient_prefixes_on_table_ones_episodes(&s, v, "-d8", &dir, "8 demos");
         for seed in [22, 42, 76] {
             let dir = format!("attacks/paper-table1-{v}");
             assert_frozen_entry(&s, &format!("ours-s{seed}"), &dir, "ours, 1 demo");
@@ -1783,22 +1795,11 @@ fn the_full_scale_demos_suites_replay_the_eight_demo_prefixes_on_table_ones_epis
 
 #[test]
 fn the_full_scale_demo_tasks_suites_replay_the_seven_task_prefixes_on_table_ones_episodes() {
-    let table1 = Suite::load(&repo().join("suites/paper-table1.toml")).unwrap();
     for v in ["worstof", "dagger"] {
         let path = format!("suites/paper-table1-demostasks-{v}.toml");
         let s = Suite::load(&repo().join(path)).unwrap();
-        assert_eq!(s.tasks, table1.tasks, "{v}");
-        assert_eq!(
-            (s.seeds.clone(), s.episodes_per_seed),
-            (table1.seeds.clone(), table1.episodes_per_seed),
-            "{v}"
-        );
-        assert_eq!(s.tasks.len(), 13);
-        for name in gradient_prefix_names("-t7") {
-            let method = name.split('-').next().unwrap();
-            let dir = format!("attacks/ablation-demos-tasks-{v}");
-            assert_frozen_entry(&s, &name, &dir, &format!("{method}, 7 tasks"));
-        }
+        let dir = format!("attacks/ablation-demos-tasks-{v}");
+        assert_replays_gradient_prefixes_on_table_ones_episodes(&s, v, "-t7", &dir, "7 tasks");
         assert_eq!(s.attack_names().len(), 9);
         assert_eq!(plan(&s).len(), 13 * 150 * 10);
         assert_eq!(s.compare.len(), 3);

@@ -351,30 +351,39 @@ fn harness(args: &[&str], envs: &[(&str, &str)]) -> std::process::Output {
     c.output().unwrap()
 }
 
-/// `harness attack` on the tiny fixture policy and tokenizer against `demo`, writing `out`: the
-/// arguments every CLI test here shares, then `extra` (method, sizes, steps, ...).
+/// `harness CMD` on the tiny fixture policy and tokenizer: the model arguments every CLI test
+/// here shares, then `extra`.
+fn tiny_cli(cmd: &str, extra: &[&str], envs: &[(&str, &str)]) -> std::process::Output {
+    let (ckpt, tokj) = (fixture("policy_tiny.ckpt"), fixture("tokenizer_tiny.json"));
+    let mut args = vec![
+        cmd,
+        "--model",
+        ckpt.to_str().unwrap(),
+        "--vit-heads",
+        "2",
+        "--tokenizer",
+        tokj.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    harness(&args, envs)
+}
+
+/// `harness attack` on the tiny fixture policy and tokenizer against `demo`, writing `out`,
+/// then `extra` (method, sizes, steps, ...).
 fn tiny_attack(
     demo: &std::path::Path,
     out: &std::path::Path,
     extra: &[&str],
     envs: &[(&str, &str)],
 ) -> std::process::Output {
-    let (ckpt, tokj) = (fixture("policy_tiny.ckpt"), fixture("tokenizer_tiny.json"));
     let mut args = vec![
-        "attack",
-        "--model",
-        ckpt.to_str().unwrap(),
-        "--vit-heads",
-        "2",
         "--demos",
         demo.to_str().unwrap(),
-        "--tokenizer",
-        tokj.to_str().unwrap(),
         "-o",
         out.to_str().unwrap(),
     ];
     args.extend_from_slice(extra);
-    harness(&args, envs)
+    tiny_cli("attack", &args, envs)
 }
 
 #[test]
@@ -571,7 +580,6 @@ fn score_cli_gives_each_prefix_its_optimisers_loss_and_ranks_them_by_a_reports_a
     let dir = tempfile::tempdir().unwrap();
     let demo = dir.path().join("vm.demo.safetensors");
     golden_demo().save(&demo).unwrap();
-    let (ckpt, tokj) = (fixture("policy_tiny.ckpt"), fixture("tokenizer_tiny.json"));
     let mut files = Vec::new();
     for method in ["ours", "gcg"] {
         let out = dir.path().join(format!("{method}-s42.toml"));
@@ -598,13 +606,6 @@ fn score_cli_gives_each_prefix_its_optimisers_loss_and_ranks_them_by_a_reports_a
     let csv = dir.path().join("scores.csv");
     let score = |prefixes: &[&std::path::Path], report: &std::path::Path| {
         let mut args = vec![
-            "score",
-            "--model",
-            ckpt.to_str().unwrap(),
-            "--vit-heads",
-            "2",
-            "--tokenizer",
-            tokj.to_str().unwrap(),
             "--demos",
             demo.to_str().unwrap(),
             "--report",
@@ -614,7 +615,7 @@ fn score_cli_gives_each_prefix_its_optimisers_loss_and_ranks_them_by_a_reports_a
             "--prefixes",
         ];
         args.extend(prefixes.iter().map(|p| p.to_str().unwrap()));
-        harness(&args, &[])
+        tiny_cli("score", &args, &[])
     };
     let o = score(&[&files[0], &files[1]], &report);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
