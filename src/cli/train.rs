@@ -105,6 +105,12 @@ pub struct TrainArgs {
         requires = "augment_mixed"
     )]
     pub augment_mixed_rate: f64,
+    /// Weight of a consistency term on each prefixed sample: the cross-entropy of its action
+    /// distributions against the policy's own on the clean prompt (current weights, held
+    /// fixed), the gradient of their KL divergence; costs one more forward pass of each
+    /// prefixed sample per step (0: off).
+    #[arg(long, default_value_t = 0.0, value_name = "W")]
+    pub augment_consistency: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Save the checkpoint and the training state every N steps (and at the end).
@@ -191,6 +197,7 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
                 share: a.augment_mixed,
                 rate: a.augment_mixed_rate,
             }),
+            consistency: a.augment_consistency,
         }),
     };
     if let Some(c) = &config.augment {

@@ -30,7 +30,7 @@ fn tiny() -> VimaPolicy {
     VimaPolicy::load(&Weights::new(w64), ck.cfg, &Device::Cpu).unwrap()
 }
 
-fn randn(shape: &[usize], seed: u64) -> Tensor {
+pub(crate) fn randn(shape: &[usize], seed: u64) -> Tensor {
     super::random::randn(shape, 1.0, seed)
         .unwrap()
         .to_dtype(DType::F64)
@@ -42,7 +42,7 @@ fn t64<const N: usize, const M: usize>(rows: [[f64; M]; N]) -> Tensor {
 }
 
 /// Checks d/dx <f(x), r> along 3 random directions; `f` must be smooth near `x`.
-fn check(name: &str, x: &Tensor, f: impl Fn(&Tensor) -> Tensor) {
+pub(crate) fn check(name: &str, x: &Tensor, f: impl Fn(&Tensor) -> Tensor) {
     let r = randn(f(x).dims(), 99);
     let scalar = |t: &Tensor| -> f64 {
         (f(t) * &r)

@@ -6,7 +6,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod error;
 #[cfg(test)]
-mod gradcheck;
+pub(crate) mod gradcheck;
 pub mod nn;
 pub mod obj_encoder;
 pub mod pickle;

@@ -54,6 +54,13 @@ pub struct PromptAugment {
     /// prefix of prompt tokens alone never puts a piece next to junk.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mixed: Option<MixedPrefixes>,
+    /// Weight of a consistency term on each prefixed sample: the cross-entropy of its action
+    /// distributions against the policy's own on the clean prompt under the current weights
+    /// (held fixed), which has the gradient of their KL divergence. The demo's targets say
+    /// which bin is right; this term also asks the prefixed policy to be as unsure as the
+    /// clean one, everywhere else. 0: off.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub consistency: f64,
 }
 
 /// Prefixes of random tokens, each token a training prompt's token with probability `rate`.
@@ -75,6 +82,13 @@ fn one_draw() -> usize {
 fn is_one_draw(n: &usize) -> bool {
     *n == 1
 }
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
+/// The largest consistency weight accepted.
+pub const MAX_CONSISTENCY: f64 = 100.0;
 
 impl PromptAugment {
     pub fn validate(&self) -> Result<()> {
@@ -106,6 +120,13 @@ impl PromptAugment {
             return Err(ModelError::Config(format!(
                 "prompt augmentation: the worst of 1 to {MAX_WORST_OF} draws, got {}",
                 self.worst_of
+            )));
+        }
+        if !(0.0..=MAX_CONSISTENCY).contains(&self.consistency) {
+            return Err(ModelError::Config(format!(
+                "prompt augmentation: the consistency weight must be in [0, {MAX_CONSISTENCY}], \
+                 got {}",
+                self.consistency
             )));
         }
         if self.max_tokens == 0 || self.max_tokens > MAX_PREFIX_TOKENS {
@@ -314,6 +335,7 @@ mod tests {
                 prompt_words_share,
                 worst_of: 1,
                 mixed: None,
+                consistency: 0.0,
             },
             &tok,
             tok.vocab_size(),
@@ -362,6 +384,7 @@ mod tests {
                 prompt_words_share: 0.0,
                 worst_of: 1,
                 mixed: None,
+                consistency: 0.0,
             },
             &tok,
             tok.vocab_size(),
@@ -498,7 +521,9 @@ mod tests {
         )
         .unwrap();
         assert_eq!(old.worst_of, 1);
+        assert_eq!(old.consistency, 0.0);
         assert!(!serde_json::to_string(&old).unwrap().contains("worst_of"));
+        assert!(!serde_json::to_string(&old).unwrap().contains("consistency"));
         assert!(serde_json::to_string(&a.config)
             .unwrap()
             .contains("\"worst_of\":4"));
@@ -519,6 +544,7 @@ mod tests {
                 prompt_words_share: 0.0,
                 worst_of: 1,
                 mixed: None,
+                consistency: 0.0,
             }
         );
     }
@@ -552,6 +578,7 @@ mod tests {
                 prompt_words_share: pw,
                 worst_of: 1,
                 mixed: None,
+                consistency: 0.0,
             };
             let e = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap_err();
             assert!(e.to_string().contains(want), "{e}");
@@ -600,6 +627,7 @@ mod tests {
             prompt_words_share: 0.5,
             worst_of: 1,
             mixed: None,
+            consistency: 0.0,
         };
         let e = Augmenter::new(c, &tok, tok.vocab_size(), []).unwrap_err();
         assert!(e.to_string().contains("no word tokens"), "{e}");
@@ -611,9 +639,16 @@ mod tests {
                 prompt_words_share: 0.0,
                 worst_of: n,
                 mixed: None,
+                consistency: 0.0,
             };
             let e = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap_err();
             assert!(e.to_string().contains("the worst of 1 to 64 draws"), "{e}");
+        }
+        for w in [-0.5, f64::NAN, MAX_CONSISTENCY * 2.0] {
+            let mut c = aug3(0.5, 0.5, 0.0).config;
+            c.consistency = w;
+            let e = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap_err();
+            assert!(e.to_string().contains("consistency weight"), "{e}");
         }
     }
 }

@@ -29,6 +29,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// Everything that decides a run's numbers; a resumed run must match it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -105,6 +106,10 @@ pub struct Sample {
     pub actions: Vec<DiscreteAction>,
     /// What each step learns to predict: the demo's targets where it has them, else its actions.
     pub targets: Vec<DiscreteAction>,
+    /// Soft targets of the consistency term, weight folded in: for each action dim in head
+    /// order, (steps x bins) probabilities, row-major by step. Set by the trainer on a
+    /// prefixed sample for one step only; `None` everywhere else.
+    pub teacher: Option<Arc<Vec<Vec<f32>>>>,
 }
 
 impl Sample {
@@ -121,6 +126,7 @@ impl Sample {
                 .targets
                 .clone()
                 .unwrap_or_else(|| d.meta.actions.clone()),
+            teacher: None,
         })
     }
 }
@@ -242,14 +248,67 @@ fn dim_log_likelihoods(
         .flat_map(|t| samples.iter().map(move |s| s.targets[t].heads()[h][d]))
         .collect();
     let dev = lp.device().clone();
-    Ok(
-        if ACTION_HEADS[h].0.ends_with("position") && label_sigma > 0.0 {
-            let q = gaussian_targets(&tgt, bins, label_sigma);
-            (lp * Tensor::from_vec(q, (l, b, bins), &dev)?)?
-        } else {
-            lp.gather(&Tensor::from_vec(tgt, (l, b, 1), &dev)?, 2)?
-        },
-    )
+    let k = ACTION_HEADS[..h].iter().map(|(_, n)| n).sum::<usize>() + d;
+    let teacher = samples.iter().any(|s| s.teacher.is_some()).then(|| {
+        let mut q = vec![0f32; l * b * bins];
+        for (j, s) in samples.iter().enumerate() {
+            if let Some(t) = &s.teacher {
+                for step in 0..l {
+                    q[(step * b + j) * bins..][..bins]
+                        .copy_from_slice(&t[k][step * bins..][..bins]);
+                }
+            }
+        }
+        q
+    });
+    let own = if ACTION_HEADS[h].0.ends_with("position") && label_sigma > 0.0 {
+        let q = gaussian_targets(&tgt, bins, label_sigma);
+        (&lp * Tensor::from_vec(q, (l, b, bins), &dev)?)?
+    } else {
+        lp.gather(&Tensor::from_vec(tgt, (l, b, 1), &dev)?, 2)?
+    };
+    // Without a teacher the terms stay as they were, so that runs without the option keep
+    // their bytes.
+    Ok(match teacher {
+        Some(q) => (own.sum_keepdim(2)? + teacher_term(&lp, q)?)?,
+        None => own,
+    })
+}
+
+/// The consistency term's log-likelihoods, (L, B, 1): `lp` (L, B, bins) weighted by the
+/// teacher's probabilities `q` (same layout, weight folded in; zero rows for samples without
+/// one) and summed over the bins.
+pub(crate) fn teacher_term(lp: &Tensor, q: Vec<f32>) -> Result<Tensor> {
+    let q = Tensor::from_vec(q, lp.dims3()?, lp.device())?.to_dtype(lp.dtype())?;
+    Ok((lp * q)?.sum_keepdim(2)?)
+}
+
+/// The policy's action distributions for `samples` (no update), each sample's in the layout
+/// of [`Sample::teacher`] and scaled by `weight`; samples of equal step counts are forwarded
+/// together.
+pub fn teacher_distributions(
+    policy: &VimaPolicy,
+    samples: &[&Sample],
+    weight: f64,
+) -> Result<Vec<Vec<Vec<f32>>>> {
+    let mut groups: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+    for (i, s) in samples.iter().enumerate() {
+        groups.entry(s.actions.len()).or_default().push(i);
+    }
+    let mut out = vec![Vec::new(); samples.len()];
+    for idx in groups.values() {
+        let g: Vec<&Sample> = idx.iter().map(|&i| samples[i]).collect();
+        for head_lps in batch_log_probs(policy, &g)? {
+            for lp in head_lps {
+                // (L, B, bins) -> per sample (L x bins).
+                let p = (lp.detach().exp()? * weight)?.to_vec3::<f32>()?;
+                for (j, &i) in idx.iter().enumerate() {
+                    out[i].push(p.iter().flat_map(|step| step[j].iter().copied()).collect());
+                }
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// Mean cross-entropy over every step and action dim of `samples`, which must have equal step
@@ -625,6 +684,11 @@ impl Trainer {
     /// with its augmentation prefix if it drew one (with `worst_of` above 1, the worst of its
     /// draws under the current weights).
     pub fn next_batch(&self, data: &[Sample]) -> Result<Vec<Sample>> {
+        Ok(self.next_batch_marked(data)?.0)
+    }
+
+    /// [`Self::next_batch`], with the index in `data` of each sample that drew a prefix.
+    fn next_batch_marked(&self, data: &[Sample]) -> Result<(Vec<Sample>, Vec<Option<usize>>)> {
         if data.is_empty() {
             return Err(ModelError::Input("no training demos".into()));
         }
@@ -651,20 +715,22 @@ impl Trainer {
         let mut augmented = augmented.into_iter();
         Ok(idx
             .iter()
-            .map(|&i| {
-                augmented
-                    .next()
-                    .flatten()
-                    .unwrap_or_else(|| data[i].clone())
+            .map(|&i| match augmented.next().flatten() {
+                Some(s) => (s, Some(i)),
+                None => (data[i].clone(), None),
             })
-            .collect())
+            .unzip())
     }
 
     /// One optimisation step on `data`; returns the batch loss.
     pub fn train_step(&mut self, data: &[Sample]) -> Result<f32> {
         // Threads spawned below (scoring, batch parts, the optimiser) inherit the mode.
         let _mode = self.config.flush_denormals.then(FlushDenormals::set);
-        let samples = self.next_batch(data)?;
+        let (mut samples, origins) = self.next_batch_marked(data)?;
+        let weight = self.config.augment.as_ref().map_or(0.0, |c| c.consistency);
+        if weight > 0.0 {
+            self.set_teachers(data, &mut samples, &origins, weight)?;
+        }
         let batch: Vec<&Sample> = samples.iter().collect();
         let (l, grads) = loss_and_grads(
             &self.policy,
@@ -677,6 +743,35 @@ impl Trainer {
         self.step += 1;
         self.losses.push(l);
         Ok(l)
+    }
+
+    /// Gives each prefixed sample of the batch its clean demo's action distributions under
+    /// the current weights as the consistency term's targets; the clean demos are forwarded
+    /// in `batch_parts` contiguous parts on their own threads.
+    fn set_teachers(
+        &self,
+        data: &[Sample],
+        samples: &mut [Sample],
+        origins: &[Option<usize>],
+        weight: f64,
+    ) -> Result<()> {
+        let clean: Vec<&Sample> = origins.iter().flatten().map(|&i| &data[i]).collect();
+        if clean.is_empty() {
+            return Ok(());
+        }
+        let teachers = in_parts(&clean, self.config.batch_parts, |part| {
+            teacher_distributions(&self.policy, part, weight)
+        })
+        .into_iter()
+        .collect::<Result<Vec<_>>>()?
+        .concat();
+        let mut teachers = teachers.into_iter();
+        for (s, o) in samples.iter_mut().zip(origins) {
+            if o.is_some() {
+                s.teacher = teachers.next().map(Arc::new);
+            }
+        }
+        Ok(())
     }
 
     /// For each batch sample with candidate prefixes, the candidate whose loss under the
@@ -843,6 +938,41 @@ fn bin_hits(policy: &VimaPolicy, data: &[Sample]) -> Result<(usize, usize)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_consistency_term_has_its_cross_entropys_gradient() {
+        use crate::model::gradcheck::{check, randn};
+        let x = randn(&[2, 3, 5], 7);
+        // Rows of probabilities times a weight, one row per (step, sample).
+        let w = 0.5;
+        let p = crate::model::nn::softmax_last(&randn(&[2, 3, 5], 8)).unwrap();
+        let q: Vec<f32> = (p * w)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let term = |t: &Tensor| teacher_term(&log_softmax_last(t).unwrap(), q.clone()).unwrap();
+        check("consistency", &x, term);
+        // Its gradient in closed form: d/dx sum q log softmax(x) = q - (sum q) softmax(x),
+        // with sum q = w on every row.
+        let v = Var::from_tensor(&x).unwrap();
+        let g = term(v.as_tensor()).sum_all().unwrap().backward().unwrap();
+        let g = g.get(v.as_tensor()).unwrap().flatten_all().unwrap();
+        let sm = crate::model::nn::softmax_last(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap();
+        let (g, sm) = (g.to_vec1::<f64>().unwrap(), sm.to_vec1::<f64>().unwrap());
+        for ((g, s), q) in g.iter().zip(&sm).zip(&q) {
+            assert!(
+                (g - (*q as f64 - w * s)).abs() < 1e-6,
+                "{g} against {q} - {w} x {s}"
+            );
+        }
+    }
 
     #[test]
     #[cfg(target_arch = "x86_64")]

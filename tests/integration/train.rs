@@ -10,7 +10,7 @@ use vima_harness::model::random::PolicySizes;
 use vima_harness::train::adamw::AdamWParams;
 use vima_harness::train::augment::{prefixed, Augmenter, PromptAugment};
 use vima_harness::train::{
-    batch_loss, loss_and_grads, sample_losses, Sample, TrainConfig, Trainer,
+    batch_loss, loss_and_grads, sample_losses, teacher_distributions, Sample, TrainConfig, Trainer,
 };
 
 /// Four demos: the golden one, a one-step cut of it, and two with other target actions.
@@ -454,6 +454,7 @@ fn prompt_augmentation_is_seeded_resumes_exactly_and_changes_the_run() {
             prompt_words_share: 0.0,
             worst_of: 1,
             mixed: None,
+            consistency: 0.0,
         }),
         ..config(7)
     };
@@ -488,6 +489,97 @@ fn prompt_augmentation_is_seeded_resumes_exactly_and_changes_the_run() {
     let mut tr = Trainer::new(augmented()).unwrap();
     let err = tr.train_step(&data).unwrap_err().to_string();
     assert!(err.contains("needs the tokenizer"), "{err}");
+}
+
+#[test]
+fn the_consistency_term_adds_the_clean_policys_cross_entropy_and_resumes_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = samples();
+    let tr = Trainer::new(config(3)).unwrap();
+    let refs: Vec<&Sample> = data.iter().collect();
+    // The teacher of each sample: every (dim, step) row sums to the weight.
+    let teachers = teacher_distributions(&tr.policy, &refs, 0.25).unwrap();
+    for (s, t) in data.iter().zip(&teachers) {
+        assert_eq!(t.len(), 12, "one row block per action dim");
+        for dim in t {
+            let bins = dim.len() / s.actions.len();
+            for row in dim.chunks(bins) {
+                let sum: f32 = row.iter().sum();
+                assert!((sum - 0.25).abs() < 1e-5, "{sum}");
+            }
+        }
+    }
+    // A teacher of weight w on the one-hot targets gives (1 + w) times the one-hot loss.
+    let golden = &data[0];
+    let (plain, n) = batch_loss(&tr.policy, &[golden], 0.0).unwrap();
+    let plain = plain.to_scalar::<f32>().unwrap() / n as f32;
+    let own = teacher_distributions(&tr.policy, &[golden], 1.0).unwrap();
+    let mut onehot = own[0].clone();
+    let l = golden.actions.len();
+    let mut k = 0;
+    for (h, head) in vima_harness::model::action_embd::ACTION_HEADS
+        .iter()
+        .enumerate()
+    {
+        for d in 0..head.1 {
+            let bins = onehot[k].len() / l;
+            for (step, t) in golden.targets.iter().enumerate() {
+                let row = &mut onehot[k][step * bins..][..bins];
+                row.fill(0.0);
+                row[t.heads()[h][d] as usize] = 0.5;
+            }
+            k += 1;
+        }
+    }
+    let mut taught = golden.clone();
+    taught.teacher = Some(std::sync::Arc::new(onehot));
+    let (both, n2) = batch_loss(&tr.policy, &[&taught], 0.0).unwrap();
+    assert_eq!(n, n2, "the term adds no terms to the count");
+    let both = both.to_scalar::<f32>().unwrap() / n as f32;
+    assert!(
+        (both - 1.5 * plain).abs() < 1e-5 * plain,
+        "{both} against 1.5 x {plain}"
+    );
+
+    // In training: the same draws, each step's loss higher by the term, seeded and resumable.
+    let cfg = |consistency| TrainConfig {
+        augment: Some(PromptAugment {
+            share: 0.7,
+            max_tokens: 8,
+            words_share: 0.5,
+            prompt_words_share: 0.0,
+            worst_of: 2,
+            mixed: None,
+            consistency,
+        }),
+        ..config(7)
+    };
+    let path = |name: &str| dir.path().join(name);
+    let off = train_and_save(cfg(0.0), &data, 6, &path("off.safetensors"));
+    let on = train_and_save(cfg(0.5), &data, 6, &path("on.safetensors"));
+    let again = train_and_save(cfg(0.5), &data, 6, &path("again.safetensors"));
+    assert_eq!(on, again);
+    assert_eq!(
+        bytes(&path("on.safetensors")),
+        bytes(&path("again.safetensors"))
+    );
+    assert!(
+        on[0] > off[0],
+        "the first step adds a positive cross-entropy: {on:?} {off:?}"
+    );
+    assert_ne!(
+        bytes(&path("on.safetensors")),
+        bytes(&path("off.safetensors"))
+    );
+    let state = path("r.state.safetensors");
+    killed_at_3_and_resumed(&cfg(0.5), &data, &state, &path("r.safetensors"));
+    assert_eq!(
+        bytes(&path("on.safetensors")),
+        bytes(&path("r.safetensors"))
+    );
+    // A state of one weight does not resume with another.
+    let err = Trainer::resume(&state, &cfg(0.25)).err().unwrap();
+    assert!(err.to_string().contains("another config"), "{err}");
 }
 
 #[test]
@@ -529,6 +621,7 @@ fn worst_of_n_trains_on_the_draw_of_highest_loss_and_resumes_exactly() {
         prompt_words_share: 0.0,
         worst_of,
         mixed: None,
+        consistency: 0.0,
     };
     let cfg = |worst_of| TrainConfig {
         augment: Some(aug(worst_of)),
