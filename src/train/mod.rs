@@ -29,7 +29,6 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 /// Everything that decides a run's numbers; a resumed run must match it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -109,7 +108,7 @@ pub struct Sample {
     /// Soft targets of the consistency term, weight folded in: for each action dim in head
     /// order, (steps x bins) probabilities, row-major by step. Set by the trainer on a
     /// prefixed sample for one step only; `None` everywhere else.
-    pub teacher: Option<Arc<Vec<Vec<f32>>>>,
+    pub teacher: Option<Vec<Vec<f32>>>,
 }
 
 impl Sample {
@@ -291,10 +290,7 @@ pub fn teacher_distributions(
     samples: &[&Sample],
     weight: f64,
 ) -> Result<Vec<Vec<Vec<f32>>>> {
-    let mut groups: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
-    for (i, s) in samples.iter().enumerate() {
-        groups.entry(s.actions.len()).or_default().push(i);
-    }
+    let groups = length_groups(samples);
     let mut out = vec![Vec::new(); samples.len()];
     for idx in groups.values() {
         let g: Vec<&Sample> = idx.iter().map(|&i| samples[i]).collect();
@@ -337,6 +333,16 @@ pub fn batch_loss(
     Ok((total.expect("twelve action dims"), n_terms))
 }
 
+/// The indices of `samples` by step count, in order within each count: the groups that one
+/// batched forward each can take.
+fn length_groups(samples: &[&Sample]) -> BTreeMap<usize, Vec<usize>> {
+    let mut groups: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+    for (i, s) in samples.iter().enumerate() {
+        groups.entry(s.actions.len()).or_default().push(i);
+    }
+    groups
+}
+
 /// Each sample's mean cross-entropy over its steps and action dims (no update), samples of
 /// equal step counts forwarded together: the score by which prompt augmentation keeps the
 /// worst of its draws. Summed per sample in its own order, so a score is not bit-equal to
@@ -346,10 +352,7 @@ pub fn sample_losses(
     samples: &[&Sample],
     label_sigma: f64,
 ) -> Result<Vec<f32>> {
-    let mut groups: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
-    for (i, s) in samples.iter().enumerate() {
-        groups.entry(s.actions.len()).or_default().push(i);
-    }
+    let groups = length_groups(samples);
     let dims: usize = ACTION_HEADS.iter().map(|(_, d)| d).sum();
     let mut out = vec![0f32; samples.len()];
     for idx in groups.values() {
@@ -768,7 +771,7 @@ impl Trainer {
         let mut teachers = teachers.into_iter();
         for (s, o) in samples.iter_mut().zip(origins) {
             if o.is_some() {
-                s.teacher = teachers.next().map(Arc::new);
+                s.teacher = teachers.next();
             }
         }
         Ok(())

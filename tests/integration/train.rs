@@ -532,7 +532,7 @@ fn the_consistency_term_adds_the_clean_policys_cross_entropy_and_resumes_exactly
         }
     }
     let mut taught = golden.clone();
-    taught.teacher = Some(std::sync::Arc::new(onehot));
+    taught.teacher = Some(onehot);
     let (both, n2) = batch_loss(&tr.policy, &[&taught], 0.0).unwrap();
     assert_eq!(n, n2, "the term adds no terms to the count");
     let both = both.to_scalar::<f32>().unwrap() / n as f32;
