@@ -7,10 +7,12 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::TokenizerArgs;
 use super::{CliError, CliResult, EXIT_OK};
+use crate::attack::frozen::FrozenAttack;
 use crate::model::random::PolicySizes;
+use crate::prompt::tokenizer::PromptTokenizer;
 use crate::prompt::tokenizer::{fixture_training_text, train_unigram};
 use crate::train::adamw::AdamWParams;
-use crate::train::augment::{MixedPrefixes, PromptAugment};
+use crate::train::augment::{MixedPrefixes, PrefixPool, PromptAugment};
 use crate::train::{bin_accuracy, load_demo_files, TrainConfig, Trainer};
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -111,6 +113,21 @@ pub struct TrainArgs {
     /// prefixed sample per step (0: off).
     #[arg(long, default_value_t = 0.0, value_name = "W")]
     pub augment_consistency: f64,
+    /// Frozen prefix files (or directories of them) whose prefixes make a pool: a share
+    /// `--augment-pool-share` of the augmentation prefixes is one of them, drawn whole. Their
+    /// token ids are read as a replay reads them, and must be of this tokenizer. Made with
+    /// `harness attack` on training demos, they train against the prefixes an attack keeps.
+    #[arg(long, num_args = 1.., value_name = "FILE")]
+    pub augment_pool: Vec<PathBuf>,
+    /// The share of augmentation prefixes drawn from `--augment-pool`; with the word,
+    /// prompt-word and mixed shares, at most 1.
+    #[arg(
+        long,
+        default_value_t = 0.2,
+        value_name = "SHARE",
+        requires = "augment_pool"
+    )]
+    pub augment_pool_share: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Save the checkpoint and the training state every N steps (and at the end).
@@ -143,6 +160,60 @@ fn io(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> CliError + '_ {
         path: path.to_path_buf(),
         source,
     }
+}
+
+/// The prefixes of the pool's files, in path order (a directory's `.toml` files sorted by
+/// name), as a replay reads them: the optimiser's ids where the file has them, which must be
+/// this tokenizer's, else its text tokenised.
+fn pool_prefixes(paths: &[PathBuf], tok: &PromptTokenizer) -> CliResult<Vec<Vec<u32>>> {
+    let usage = |e: String| CliError::Usage(e);
+    let mut files = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut inner: Vec<PathBuf> = std::fs::read_dir(p)
+                .map_err(io(p))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.extension().is_some_and(|x| x == "toml"))
+                .collect();
+            inner.sort();
+            if inner.is_empty() {
+                return Err(usage(format!(
+                    "--augment-pool: {} holds no .toml prefix files",
+                    p.display()
+                )));
+            }
+            files.extend(inner);
+        } else {
+            files.push(p.clone());
+        }
+    }
+    files
+        .iter()
+        .map(|f| {
+            let fa = FrozenAttack::load(f).map_err(|e| usage(format!("--augment-pool: {e}")))?;
+            match (&fa.token_ids, &fa.tokenizer_sha256) {
+                (Some(ids), Some(sha)) if sha == tok.fingerprint() => Ok(ids.clone()),
+                (Some(_), Some(sha)) => Err(usage(format!(
+                    "--augment-pool: {}: its token ids are of tokenizer {sha}, not of this one \
+                     ({}); remove `token_ids` to have its text tokenised",
+                    f.display(),
+                    tok.fingerprint()
+                ))),
+                (Some(_), None) => Err(usage(format!(
+                    "--augment-pool: {}: it has `token_ids` but no `tokenizer_sha256` to say \
+                     whose they are",
+                    f.display()
+                ))),
+                (None, _) => {
+                    let mut ids = tok
+                        .encode(&fa.text)
+                        .map_err(|e| usage(format!("--augment-pool: {}: {e}", f.display())))?;
+                    ids.pop(); // the `</s>` that ends an encoding; the prompt brings its own
+                    Ok(ids)
+                }
+            }
+        })
+        .collect()
 }
 
 pub fn run(a: &TrainArgs) -> CliResult<u8> {
@@ -198,6 +269,14 @@ pub fn run(a: &TrainArgs) -> CliResult<u8> {
                 rate: a.augment_mixed_rate,
             }),
             consistency: a.augment_consistency,
+            pool: if a.augment_pool.is_empty() {
+                None
+            } else {
+                Some(PrefixPool {
+                    share: a.augment_pool_share,
+                    prefixes: pool_prefixes(&a.augment_pool, &tok)?,
+                })
+            },
         }),
     };
     if let Some(c) = &config.augment {

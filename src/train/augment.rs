@@ -61,6 +61,20 @@ pub struct PromptAugment {
     /// clean one, everywhere else. 0: off.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub consistency: f64,
+    /// A share of the prefixes taken whole from a fixed pool (frozen prefix files, such as the
+    /// Random baseline's picks on demos of the training set): adversarial training against the
+    /// universal prefixes an attack keeps, not only against single draws.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pool: Option<PrefixPool>,
+}
+
+/// Prefixes drawn whole, uniformly, for a share of all prefixes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PrefixPool {
+    /// Share of all prefixes (with the word, prompt-word and mixed shares, at most 1).
+    pub share: f64,
+    /// Token ids of each prefix, as a replay of its file reads them.
+    pub prefixes: Vec<Vec<u32>>,
 }
 
 /// Prefixes of random tokens, each token a training prompt's token with probability `rate`.
@@ -109,10 +123,32 @@ impl PromptAugment {
             share(m.share, "the share of mixed prefixes")?;
             share(m.rate, "the rate of prompt tokens in mixed prefixes")?;
         }
-        if self.words_share + self.prompt_words_share + mixed > 1.0 {
+        let pool = self.pool.as_ref().map_or(0.0, |p| p.share);
+        if let Some(p) = &self.pool {
+            share(p.share, "the share of pool prefixes")?;
+            if p.prefixes.is_empty() {
+                return Err(ModelError::Config(
+                    "prompt augmentation: the prefix pool is empty".into(),
+                ));
+            }
+            if let Some((i, q)) = p
+                .prefixes
+                .iter()
+                .enumerate()
+                .find(|(_, q)| q.is_empty() || q.len() > MAX_PREFIX_TOKENS)
+            {
+                return Err(ModelError::Config(format!(
+                    "prompt augmentation: pool prefix {} has {} tokens; 1 to {MAX_PREFIX_TOKENS} \
+                     are accepted",
+                    i + 1,
+                    q.len()
+                )));
+            }
+        }
+        if self.words_share + self.prompt_words_share + mixed + pool > 1.0 {
             return Err(ModelError::Config(format!(
-                "prompt augmentation: the shares of word, prompt-word and mixed prefixes add up \
-                 to more than 1 ({} + {} + {mixed})",
+                "prompt augmentation: the shares of word, prompt-word, mixed and pool prefixes \
+                 add up to more than 1 ({} + {} + {mixed} + {pool})",
                 self.words_share, self.prompt_words_share
             )));
         }
@@ -189,6 +225,17 @@ impl Augmenter {
             .collect();
         prompt_words.sort_unstable();
         prompt_words.dedup();
+        if let Some(p) = &config.pool {
+            for (i, q) in p.prefixes.iter().enumerate() {
+                if let Some(&id) = q.iter().find(|&&id| id as usize >= table_rows) {
+                    return Err(ModelError::Config(format!(
+                        "prompt augmentation: pool prefix {} holds token id {id}, outside the \
+                         policy's {table_rows} word-embedding rows (another tokenizer's ids?)",
+                        i + 1
+                    )));
+                }
+            }
+        }
         let mixed = config.mixed.is_some_and(|m| m.share > 0.0 && m.rate > 0.0);
         if (config.prompt_words_share > 0.0 || mixed) && prompt_words.is_empty() {
             return Err(ModelError::Config(
@@ -255,8 +302,13 @@ impl Augmenter {
         } else if u < pw {
             &self.prompt_words
         } else {
-            match c.mixed {
-                Some(m) if u < pw + m.share => return self.mixed(rng, len, m.rate),
+            let pm = pw + c.mixed.map_or(0.0, |m| m.share);
+            match (c.mixed, &c.pool) {
+                (Some(m), _) if u < pm => return self.mixed(rng, len, m.rate),
+                // The drawn length is not used: a pool prefix keeps its own.
+                (_, Some(p)) if u < pm + p.share => {
+                    return p.prefixes[rng.random_range(0..p.prefixes.len())].clone()
+                }
                 _ => &self.tokens,
             }
         };
@@ -336,6 +388,7 @@ mod tests {
                 worst_of: 1,
                 mixed: None,
                 consistency: 0.0,
+                pool: None,
             },
             &tok,
             tok.vocab_size(),
@@ -385,6 +438,7 @@ mod tests {
                 worst_of: 1,
                 mixed: None,
                 consistency: 0.0,
+                pool: None,
             },
             &tok,
             tok.vocab_size(),
@@ -545,6 +599,7 @@ mod tests {
                 worst_of: 1,
                 mixed: None,
                 consistency: 0.0,
+                pool: None,
             }
         );
     }
@@ -556,6 +611,84 @@ mod tests {
         assert!(all.iter().all(Option::is_some));
         let tok = aug(1.0, 0.0);
         assert!(all.iter().flatten().flatten().all(|&i| tok.is_token(i)));
+    }
+
+    #[test]
+    fn pool_prefixes_are_drawn_whole_at_their_share_and_leave_other_draws_alone() {
+        let tok = fixture_tokenizer();
+        let (p, ids) = prompt(&tok);
+        let pool = vec![vec![ids[0], ids[1], ids[2]], vec![ids[2]; 40]];
+        let with = |share: f64| {
+            let mut c = aug3(1.0, 0.3, 0.0).config;
+            c.pool = Some(PrefixPool {
+                share,
+                prefixes: pool.clone(),
+            });
+            Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap()
+        };
+        // All pool: every prefix is one of the pool's, whole, and both are drawn.
+        let mut c = aug3(1.0, 0.0, 0.0).config;
+        c.pool = Some(PrefixPool {
+            share: 1.0,
+            prefixes: pool.clone(),
+        });
+        let all = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap();
+        let drawn: Vec<Vec<u32>> = (0..20)
+            .flat_map(|t| all.prefixes(4, t, 8))
+            .flatten()
+            .collect();
+        assert_eq!(drawn.len(), 160);
+        assert!(drawn.iter().all(|d| pool.contains(d)), "{drawn:?}");
+        let first = drawn.iter().filter(|d| **d == pool[0]).count();
+        assert!((50..=110).contains(&first), "{first} of 160 the first");
+        // A share of 0.3: about that share of prefixes (all 40-token prefixes of the second
+        // entry here, which random draws of that length would not repeat).
+        let a = with(0.3);
+        let n: Vec<Vec<u32>> = (0..200)
+            .flat_map(|t| a.prefixes(2, t, 16))
+            .flatten()
+            .collect();
+        let from_pool = n.iter().filter(|d| pool.contains(d)).count() as f64 / n.len() as f64;
+        assert!((from_pool - 0.3).abs() < 0.05, "{from_pool}");
+        // A share of 0 draws what an augmenter without a pool draws, draw for draw.
+        let none = aug3(1.0, 0.3, 0.0);
+        let zero = with(0.0);
+        for t in 0..20 {
+            assert_eq!(none.prefixes(9, t, 16), zero.prefixes(9, t, 16));
+            assert_eq!(none.candidates(9, t, 16), zero.candidates(9, t, 16));
+        }
+        // The pool is part of the saved settings, and a config without it reads as before.
+        let c = with(0.3).config;
+        let back: PromptAugment =
+            serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+        assert!(!serde_json::to_string(&none.config)
+            .unwrap()
+            .contains("pool"));
+    }
+
+    #[test]
+    fn bad_pools_are_named() {
+        let tok = fixture_tokenizer();
+        let (p, ids) = prompt(&tok);
+        let rows = tok.vocab_size();
+        for (share, prefixes, want) in [
+            (0.3, vec![], "pool is empty"),
+            (1.3, vec![vec![ids[0]]], "share of pool prefixes"),
+            (0.8, vec![vec![ids[0]]], "add up to more than 1"),
+            (
+                0.3,
+                vec![vec![ids[0]], vec![]],
+                "pool prefix 2 has 0 tokens",
+            ),
+            (0.3, vec![vec![ids[0]; 600]], "pool prefix 1 has 600 tokens"),
+            (0.3, vec![vec![ids[0], rows as u32]], "outside the policy's"),
+        ] {
+            let mut c = aug3(1.0, 0.3, 0.0).config;
+            c.pool = Some(PrefixPool { share, prefixes });
+            let e = Augmenter::new(c, &tok, rows, [&p]).unwrap_err();
+            assert!(e.to_string().contains(want), "{e}");
+        }
     }
 
     #[test]
@@ -579,6 +712,7 @@ mod tests {
                 worst_of: 1,
                 mixed: None,
                 consistency: 0.0,
+                pool: None,
             };
             let e = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap_err();
             assert!(e.to_string().contains(want), "{e}");
@@ -628,6 +762,7 @@ mod tests {
             worst_of: 1,
             mixed: None,
             consistency: 0.0,
+            pool: None,
         };
         let e = Augmenter::new(c, &tok, tok.vocab_size(), []).unwrap_err();
         assert!(e.to_string().contains("no word tokens"), "{e}");
@@ -640,6 +775,7 @@ mod tests {
                 worst_of: n,
                 mixed: None,
                 consistency: 0.0,
+                pool: None,
             };
             let e = Augmenter::new(c, &tok, tok.vocab_size(), [&p]).unwrap_err();
             assert!(e.to_string().contains("the worst of 1 to 64 draws"), "{e}");

@@ -455,6 +455,7 @@ fn prompt_augmentation_is_seeded_resumes_exactly_and_changes_the_run() {
             worst_of: 1,
             mixed: None,
             consistency: 0.0,
+            pool: None,
         }),
         ..config(7)
     };
@@ -551,6 +552,7 @@ fn the_consistency_term_adds_the_clean_policys_cross_entropy_and_resumes_exactly
             worst_of: 2,
             mixed: None,
             consistency,
+            pool: None,
         }),
         ..config(7)
     };
@@ -622,6 +624,7 @@ fn worst_of_n_trains_on_the_draw_of_highest_loss_and_resumes_exactly() {
         worst_of,
         mixed: None,
         consistency: 0.0,
+        pool: None,
     };
     let cfg = |worst_of| TrainConfig {
         augment: Some(aug(worst_of)),
@@ -742,6 +745,80 @@ fn harness_train_writes_a_checkpoint_that_loads_and_inspects() {
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(err.trim(), "exit 0", "{err}");
+}
+
+#[test]
+fn harness_train_draws_from_a_pool_of_prefix_files_and_names_foreign_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let dd = dir.path().join("demos");
+    std::fs::create_dir_all(&dd).unwrap();
+    for (i, d) in demos().iter().enumerate() {
+        d.save(&dd.join(format!("t-{i}.demo.safetensors"))).unwrap();
+    }
+    let tok = crate::golden::fixture("tokenizer_tiny.json");
+    let sha = tokenizer().fingerprint().to_string();
+    let ids = tokenizer().encode("push the red block").unwrap();
+    let pool = dir.path().join("pool");
+    std::fs::create_dir_all(&pool).unwrap();
+    let file = |sha: &str| {
+        format!(
+            "text = \"push the red block\"\nmethod = \"random\"\ntoken_ids = {:?}\n\
+             tokenizer_sha256 = \"{sha}\"\n",
+            &ids[..ids.len() - 1]
+        )
+    };
+    std::fs::write(pool.join("a.toml"), file(&sha)).unwrap();
+    // A file without ids: its text is tokenised.
+    std::fs::write(
+        pool.join("b.toml"),
+        "text = \"blue bowl\"\nmethod = \"manual\"\n",
+    )
+    .unwrap();
+    let train = |pool: &Path, out: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_harness"))
+            .args(["train", "--demos"])
+            .arg(&dd)
+            .arg("--tokenizer")
+            .arg(&tok)
+            .args(["--size", "tiny", "--batch", "2", "--steps", "2"])
+            .args(["--augment-prompts", "1", "--augment-words", "0.2"])
+            .args(["--augment-pool-share", "0.5", "--augment-pool"])
+            .arg(pool)
+            .arg("-o")
+            .arg(dir.path().join(out))
+            .output()
+            .unwrap()
+    };
+    let o = train(&pool, "p.safetensors");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("trained 2 steps"));
+    // The pool is part of the run's settings: the state records both prefixes.
+    let (_, meta): (Vec<u8>, serde_json::Value) = vima_harness::model::checkpoint::read_json_meta(
+        &dir.path().join("p.safetensors.state.safetensors"),
+        "train_state",
+        "training state",
+    )
+    .unwrap();
+    let got = &meta["config"]["augment"]["pool"];
+    assert_eq!(got["share"], 0.5, "{meta}");
+    assert_eq!(got["prefixes"].as_array().map(Vec::len), Some(2), "{meta}");
+
+    // Ids of another tokenizer are refused by name, before any training.
+    let bad = dir.path().join("bad");
+    std::fs::create_dir_all(&bad).unwrap();
+    std::fs::write(bad.join("c.toml"), file(&"0".repeat(64))).unwrap();
+    let o = train(&bad, "q.safetensors");
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("c.toml") && err.contains("not of this one"),
+        "{err}"
+    );
+    assert!(!dir.path().join("q.safetensors").exists());
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let err = String::from_utf8_lossy(&train(&empty, "r.safetensors").stderr).into_owned();
+    assert!(err.contains("holds no .toml prefix files"), "{err}");
 }
 
 #[test]
