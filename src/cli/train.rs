@@ -170,12 +170,7 @@ fn pool_prefixes(paths: &[PathBuf], tok: &PromptTokenizer) -> CliResult<Vec<Vec<
     let mut files = Vec::new();
     for p in paths {
         if p.is_dir() {
-            let mut inner: Vec<PathBuf> = std::fs::read_dir(p)
-                .map_err(io(p))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|f| f.extension().is_some_and(|x| x == "toml"))
-                .collect();
-            inner.sort();
+            let inner = crate::common::files::files_in(p, ".toml").map_err(io(p))?;
             if inner.is_empty() {
                 return Err(usage(format!(
                     "--augment-pool: {} holds no .toml prefix files",

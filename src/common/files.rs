@@ -21,6 +21,20 @@ pub fn at(path: &Path) -> impl FnOnce(std::io::Error) -> PathError + '_ {
     }
 }
 
+/// The entries of `dir` whose names end in `suffix`, sorted (directory order is not portable).
+pub fn files_in(dir: &Path, suffix: &str) -> std::io::Result<Vec<PathBuf>> {
+    let mut out: Vec<PathBuf> = std::fs::read_dir(dir)?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|f| {
+            f.file_name()
+                .is_some_and(|n| n.to_string_lossy().ends_with(suffix))
+        })
+        .collect();
+    out.sort();
+    Ok(out)
+}
+
 /// Writes `bytes` to `path` atomically (parent created, temp file synced, then renamed), so a
 /// kill never leaves half a file; the error names the path that failed. Every file the harness
 /// writes goes through here.

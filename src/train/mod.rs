@@ -141,16 +141,14 @@ pub fn load_demo_files(
     let mut files = Vec::new();
     for p in paths {
         if p.is_dir() {
-            let rd = std::fs::read_dir(p).map_err(|source| ModelError::Io {
-                path: p.clone(),
-                source,
-            })?;
-            for e in rd.flatten() {
-                let f = e.path();
-                if f.to_string_lossy().ends_with(".demo.safetensors") {
-                    files.push(f);
-                }
-            }
+            files.extend(
+                crate::common::files::files_in(p, ".demo.safetensors").map_err(|source| {
+                    ModelError::Io {
+                        path: p.clone(),
+                        source,
+                    }
+                })?,
+            );
         } else {
             files.push(p.clone());
         }

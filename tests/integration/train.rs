@@ -689,14 +689,20 @@ fn worst_of_n_trains_on_the_draw_of_highest_loss_and_resumes_exactly() {
     assert!(err.to_string().contains("another config"), "{err}");
 }
 
-#[test]
-fn harness_train_writes_a_checkpoint_that_loads_and_inspects() {
-    let dir = tempfile::tempdir().unwrap();
-    let dd = dir.path().join("demos");
+/// `root/demos`, holding the fixture demos as files.
+fn demo_dir(root: &Path) -> PathBuf {
+    let dd = root.join("demos");
     std::fs::create_dir_all(&dd).unwrap();
     for (i, d) in demos().iter().enumerate() {
         d.save(&dd.join(format!("t-{i}.demo.safetensors"))).unwrap();
     }
+    dd
+}
+
+#[test]
+fn harness_train_writes_a_checkpoint_that_loads_and_inspects() {
+    let dir = tempfile::tempdir().unwrap();
+    let dd = demo_dir(dir.path());
     let out = dir.path().join("policy.safetensors");
     let tok = crate::golden::fixture("tokenizer_tiny.json");
     let train = |steps: &str, out: &Path, sizes: &[&str]| {
@@ -750,11 +756,7 @@ fn harness_train_writes_a_checkpoint_that_loads_and_inspects() {
 #[test]
 fn harness_train_draws_from_a_pool_of_prefix_files_and_names_foreign_ones() {
     let dir = tempfile::tempdir().unwrap();
-    let dd = dir.path().join("demos");
-    std::fs::create_dir_all(&dd).unwrap();
-    for (i, d) in demos().iter().enumerate() {
-        d.save(&dd.join(format!("t-{i}.demo.safetensors"))).unwrap();
-    }
+    let dd = demo_dir(dir.path());
     let tok = crate::golden::fixture("tokenizer_tiny.json");
     let sha = tokenizer().fingerprint().to_string();
     let ids = tokenizer().encode("push the red block").unwrap();
