@@ -961,6 +961,42 @@ fn the_dagger_fragment_ablation_cuts_only_the_fragment_out_of_table_ones_prefixe
     );
 }
 
+#[test]
+fn the_random_pick_ablation_cuts_only_its_task_word_pieces_out() {
+    let s = Suite::load(&repo().join("suites/ablation-fragment-s76-worstof.toml")).unwrap();
+    assert_eq!(
+        s.tasks,
+        [
+            "twist",
+            "manipulate_old_neighbor",
+            "rearrange",
+            "follow_order"
+        ]
+    );
+    let name = "random-t48-s76";
+    let (path, whole) = frozen_prefix(&s, name);
+    let source = repo().join("attacks/testbed-worstof-random/random-t48-s76.toml");
+    assert_eq!(path, source.canonicalize().unwrap());
+    // Each piece is in the prefix once, inside a word: cutting it leaves the word's rest.
+    let cut = |text: &str, piece: &str| {
+        assert_eq!(text.matches(piece).count(), 1, "{piece}");
+        let words: Vec<String> = text.split(' ').map(|w| w.replacen(piece, "", 1)).collect();
+        assert!(
+            words.iter().all(|w| !w.is_empty()),
+            "{piece} is a word of its own"
+        );
+        words.join(" ")
+    };
+    let variant = |tag: &str| frozen_prefix(&s, &format!("{name}-{tag}")).1;
+    assert_eq!(variant("no-twi"), cut(&whole, "Twi"));
+    assert_eq!(variant("no-earrange"), cut(&whole, "earrange"));
+    assert_eq!(variant("no-both"), cut(&cut(&whole, "Twi"), "earrange"));
+    // The whole pick and three cuts, each replayed with the clean run: 4 tasks x 150 x 5.
+    assert_eq!(s.attack_names().len(), 4);
+    assert_eq!(plan(&s).len(), 4 * 150 * 5);
+    assert_eq!(s.compare.len(), 3);
+}
+
 /// The nine names `{method}{tag}-s{seed}` of the GCG, M-GCG and ours entries at seeds 22, 42
 /// and 76, in that (sorted) order: Table I's with an empty `tag`.
 fn gradient_prefix_names(tag: &str) -> Vec<String> {
