@@ -914,6 +914,16 @@ fn the_ours_fragment_ablation_suite_cuts_only_the_task_words_out() {
     assert_eq!(plan(&s).len(), 7 * 50 * 10);
 }
 
+/// `text` with the first `piece` in each word cut out, and words left empty by the cut dropped.
+fn cut_out_of_words(text: &str, piece: &str) -> String {
+    let words: Vec<String> = text
+        .split(' ')
+        .map(|w| w.replacen(piece, "", 1))
+        .filter(|w| !w.is_empty())
+        .collect();
+    words.join(" ")
+}
+
 /// A fragment ablation suite replays each of Table I's prefixes in `whole` (its own file under
 /// `table1_dir`) and the same prefix with `earrange` cut out of its word, on the seven tasks of
 /// the candidate's ablation, 50 episodes each.
@@ -928,12 +938,7 @@ fn assert_cuts_only_the_fragment(suite: &str, table1_dir: &str, whole: &[&str]) 
         assert_eq!(path, table1.canonicalize().unwrap());
         assert_eq!(text.matches("earrange").count(), 1, "{name}");
         let cut = frozen_prefix(&s, &format!("{name}-no-earrange")).1;
-        let words: Vec<String> = text
-            .split(' ')
-            .map(|w| w.replacen("earrange", "", 1))
-            .filter(|w| !w.is_empty())
-            .collect();
-        assert_eq!(cut, words.join(" "), "{name}");
+        assert_eq!(cut, cut_out_of_words(&text, "earrange"), "{name}");
     }
     // Each prefix whole and cut, each replayed with the clean run.
     let n = 2 * whole.len();
@@ -980,12 +985,11 @@ fn the_random_pick_ablation_cuts_only_its_task_word_pieces_out() {
     // Each piece is in the prefix once, inside a word: cutting it leaves the word's rest.
     let cut = |text: &str, piece: &str| {
         assert_eq!(text.matches(piece).count(), 1, "{piece}");
-        let words: Vec<String> = text.split(' ').map(|w| w.replacen(piece, "", 1)).collect();
         assert!(
-            words.iter().all(|w| !w.is_empty()),
+            text.split(' ').all(|w| w != piece),
             "{piece} is a word of its own"
         );
-        words.join(" ")
+        cut_out_of_words(text, piece)
     };
     let variant = |tag: &str| frozen_prefix(&s, &format!("{name}-{tag}")).1;
     assert_eq!(variant("no-twi"), cut(&whole, "Twi"));
