@@ -787,6 +787,21 @@ fn the_gray_box_is_another_size_than_the_model_its_prefixes_were_optimised_on() 
 }
 
 #[test]
+fn the_pool_trained_trial_is_the_file_its_results_name() {
+    // docs/results/testbed.md: the twentieth trial, committed as models/testbed-pool.safetensors;
+    // its figures there are for these bytes. Loading checks the data digest written with it.
+    let path = repo().join("models/testbed-pool.safetensors");
+    let pool = crate::model::checkpoint::load(&path).unwrap();
+    let testbed =
+        crate::model::checkpoint::load(&repo().join("models/testbed-worstof.safetensors")).unwrap();
+    assert_eq!(pool.cfg, testbed.cfg);
+    assert_eq!(
+        pool.sha256,
+        "54d04d4c0345d1ddbc18afe934967f6472b8647c143183550585767008c0243e"
+    );
+}
+
+#[test]
 fn upstream_path_is_resolved_checked_and_left_out_of_the_fingerprint() {
     let e = err(&format!("{OK}upstream_path = \"..\"\n"));
     assert!(
