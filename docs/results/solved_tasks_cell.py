@@ -1,7 +1,7 @@
 """The Random cells read over the tasks a checkpoint solves at least half the time: for each
-run directory, per token count (entry names holding t25 / t48), each entry's conditional ASR
-averaged over all tasks and over the tasks whose clean success in that run is at least half
-(report.json, defence "none").
+run directory, per token count, each Random entry's conditional ASR (entries named random...-t25
+or random...-t48; the random-words controls are others) averaged over all tasks and over the
+tasks whose clean success in that run is at least half (report.json, defence "none").
 
 usage: solved_tasks_cell.py RUN_OUT..."""
 import json, sys
@@ -13,7 +13,8 @@ for run in sys.argv[1:]:
     for tokens in ("t25", "t48"):
         every, solved = [], []
         for a in d["attacks"]:
-            if a["defense"] != "none" or tokens not in a["attack"]:
+            name = a["attack"]
+            if a["defense"] != "none" or not name.startswith("random") or tokens not in name:
                 continue
             rates = {t["task"]: t["conditional_asr"]["value"] for t in a["tasks"]}
             every.append(sum(rates.values()) / len(rates))
