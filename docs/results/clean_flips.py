@@ -4,17 +4,12 @@ episodes, the share of A's clean successes that B fails, per task, and its mean 
 With --attack NAME, also that attack's conditional ASR on every B, pooled the same way.
 
 usage: clean_flips.py [--attack NAME] A_OUT:B_OUT ...   (run directories holding episodes.jsonl)"""
-import json, sys
+import sys
+from paired_power import load as load_journal
 
 def load(run):
-    out = {}
-    for line in open(run + "/episodes.jsonl"):
-        d = json.loads(line)
-        if "episode" in d and d["episode"]["error"] is None:
-            e = d["episode"]; k = e["key"]
-            if k["defense"] == "none":
-                out[(k["task"], k["attack"], k["seed"])] = e["success"]
-    return out
+    """A run's outcomes without defence, by (task, attack, env seed)."""
+    return {(t, a, s): ok for (t, a, d, s), ok in load_journal(run + "/episodes.jsonl").items() if d == "none"}
 
 def broken(a, b, task, att_a, att_b):
     """(k, n): episodes of `task` that run a solved under att_a and run b failed under att_b."""
