@@ -802,6 +802,36 @@ fn the_pool_trained_trial_is_the_file_its_results_name() {
 }
 
 #[test]
+fn the_grown_trial_is_the_file_its_results_name() {
+    // docs/results/testbed.md: the twenty-sixth trial (the twentieth grown to this sizes file,
+    // then trained), committed as models/testbed-grown.safetensors; its figures there are for
+    // these bytes. Loading checks the data digest written with it.
+    use crate::model::random::PolicySizes;
+    let grown =
+        crate::model::checkpoint::load(&repo().join("models/testbed-grown.safetensors")).unwrap();
+    let read = PolicySizes::of_weights(&grown.cfg, &grown.weights).unwrap();
+    let file: PolicySizes = serde_json::from_str(
+        &std::fs::read_to_string(repo().join("models/testbed-grown-sizes.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        PolicySizes {
+            vocab: read.vocab,
+            ..file
+        },
+        read
+    );
+    assert_eq!(
+        (read.vit_width, read.vit_layers, read.n_params()),
+        (128, 2, 3_513_408)
+    );
+    assert_eq!(
+        grown.sha256,
+        "dcda8513ca69d6fc9bb311b70df7f8dad1e4ffcd7fd4ee48415ec2d9de7ed180"
+    );
+}
+
+#[test]
 fn upstream_path_is_resolved_checked_and_left_out_of_the_fingerprint() {
     let e = err(&format!("{OK}upstream_path = \"..\"\n"));
     assert!(
